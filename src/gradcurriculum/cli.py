@@ -17,6 +17,22 @@ data_app = typer.Typer(help="Create, import, export and inspect scenario stores.
 app.add_typer(data_app, name="data")
 
 
+def _register_optional(module: str, name: str) -> None:
+    """Sub-apps that live beside their library code (``<package>/cli.py``), added when importable."""
+    import importlib
+
+    try:
+        sub = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name != module:
+            raise
+        return
+    app.add_typer(sub.app, name=name)
+
+
+_register_optional("gradcurriculum.valuation.cli", "score")
+
+
 def _fail(message: str) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code=2)

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from scenes import straight_scene
 from gradcurriculum.scenario.contract import FIELDS, NUM_LANES, validate_sample
 from gradcurriculum.scenario.features import EgoFrame, extract_features, select_and_resample, wrap_angle
+from scenes import straight_scene
 
 
 @pytest.fixture

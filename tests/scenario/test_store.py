@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from scenes import make_items
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.contract import FIELDS
 from gradcurriculum.scenario.store import (
@@ -17,6 +16,7 @@ from gradcurriculum.scenario.store import (
     StoreWriter,
     write_store,
 )
+from scenes import make_items
 
 
 def test_round_trip_bit_exact(small_store):
