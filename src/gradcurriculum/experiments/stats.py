@@ -60,7 +60,9 @@ class Comparison:
 def check_results_table(df: pd.DataFrame, where: str = "results") -> pd.DataFrame:
     missing = [c for c in REQUIRED_COLUMNS if c not in df.columns]
     if missing:
-        raise ValueError(f"{where}: missing columns {missing}; expected {list(REQUIRED_COLUMNS)} (tidy: one row per run x metric)")
+        raise ValueError(
+            f"{where}: missing columns {missing}; expected {list(REQUIRED_COLUMNS)} (tidy: one row per run x metric)"
+        )
     if df["value"].isna().any():
         bad = df[df["value"].isna()][["method", "seed", "metric"]].head(3).to_dict("records")
         raise ValueError(f"{where}: NaN values, e.g. {bad}")

@@ -1,0 +1,114 @@
+"""Result tables as Markdown and LaTeX (booktabs), best values in bold, captions that state conventions.
+
+Every table is a function of the tidy results table (and score tables), so it regenerates
+without retraining. All metrics are lower-is-better.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from gradcurriculum.experiments.stats import compare_methods, summarise
+from gradcurriculum.io import write_text_atomic
+
+METRIC_LABELS = {
+    "plan_ade": "planADE [m]", "plan_fde": "planFDE [m]", "plan_ahe": "planAHE [rad]", "plan_fhe": "planFHE [rad]",
+    "pred_ade": "predADE [m]", "pred_fde": "predFDE [m]",
+}
+STD_NOTE = "std is the population std (ddof = 0) over seeds, as in the paper"
+
+
+@dataclass
+class Table:
+    name: str  # file stem
+    caption: str
+    frame: pd.DataFrame  # cells as strings, index = row labels
+    bold: pd.DataFrame | None = None  # same shape, True where the cell is the best of its column
+
+    def _cells(self, fmt: str) -> pd.DataFrame:
+        cells = self.frame.copy()
+        if self.bold is not None:
+            for col in cells.columns:
+                mark = self.bold[col].fillna(False).astype(bool)
+                wrap = (lambda s: f"**{s}**") if fmt == "md" else (lambda s: f"\\textbf{{{s}}}")
+                cells.loc[mark, col] = cells.loc[mark, col].map(wrap)
+        return cells
+
+    def to_markdown(self) -> str:
+        return f"**{self.caption}**\n\n" + self._cells("md").to_markdown() + "\n"
+
+    def to_latex(self) -> str:
+        cells = self._cells("tex")
+        cells = cells.map(lambda s: s.replace("±", r"$\pm$").replace("_", r"\_") if "textbf" not in s
+                          else s.replace("±", r"$\pm$"))
+        cells.index = [str(i).replace("_", r"\_") for i in cells.index]
+        cells.columns = [str(c).replace("_", r"\_") for c in cells.columns]
+        body = cells.style.to_latex(hrules=True, caption=self.caption.replace("_", r"\_"),
+                                    label=f"tab:{self.name}", position_float="centering")
+        return body
+
+    def write(self, out_dir: str | Path) -> list[Path]:
+        out_dir = Path(out_dir)
+        return [write_text_atomic(out_dir / f"{self.name}.md", self.to_markdown()),
+                write_text_atomic(out_dir / f"{self.name}.tex", self.to_latex())]
+
+
+def _best_mask(values: pd.DataFrame) -> pd.DataFrame:
+    return values.eq(values.min(axis=0), axis=1) & values.notna()
+
+
+def metrics_table(results: pd.DataFrame, metrics: list[str] | None = None) -> Table:
+    """Mean ± std per method and metric, with the CV of planning ADE."""
+    metrics = metrics or [m for m in METRIC_LABELS if m in set(results["metric"])]
+    means, cells = {}, {}
+    for metric in metrics:
+        for s in summarise(results, metric):
+            means.setdefault(METRIC_LABELS.get(metric, metric), {})[s.method] = s.mean
+            cells.setdefault(METRIC_LABELS.get(metric, metric), {})[s.method] = f"{s.mean:.3f} ± {s.std:.3f}"
+            if metric == "plan_ade":
+                cells.setdefault("CV (planADE)", {})[s.method] = f"{s.cv:.3f}"
+                means.setdefault("CV (planADE)", {})[s.method] = np.nan
+    frame, values = pd.DataFrame(cells), pd.DataFrame(means)
+    n = results.groupby("method")["seed"].nunique()
+    caption = (f"Mean ± std over seeds (n = {n.min()}" + (f"-{n.max()}" if n.max() != n.min() else "")
+               + f"); {STD_NOTE}; CV = std / mean; lower is better, best in bold.")
+    return Table("metrics", caption, frame, _best_mask(values))
+
+
+def per_seed_table(results: pd.DataFrame, metric: str = "plan_ade") -> Table:
+    rows = results[results["metric"] == metric].pivot(index="method", columns="seed", values="value")
+    rows = rows.reindex(pd.unique(results["method"]))
+    frame = rows.map(lambda v: "" if pd.isna(v) else f"{v:.3f}")
+    frame.columns = [f"seed {c}" for c in frame.columns]
+    bold = _best_mask(rows)
+    bold.columns = frame.columns
+    return Table(f"per_seed_{metric}", f"{METRIC_LABELS.get(metric, metric)} per seed; best per seed in bold.",
+                 frame, bold)
+
+
+def comparisons_table(results: pd.DataFrame, metric: str = "plan_ade", vs: str | None = None) -> Table:
+    _, comparisons, warns = compare_methods(results, metric, vs=vs)
+    frame = pd.DataFrame([{
+        "a - b": f"{c.a} - {c.b}", "n": str(c.n), "mean diff": f"{c.mean_diff:+.3f}",
+        "95% CI": f"[{c.ci_low:+.3f}, {c.ci_high:+.3f}]", "t": f"{c.t:.2f}", "p (t)": f"{c.p:.3g}",
+        "d_z": "undef." if np.isnan(c.d_z) else f"{c.d_z:+.2f}", "p (perm.)": f"{c.p_permutation:.3g}",
+        "p (Wilcoxon)": "-" if c.p_wilcoxon is None else f"{c.p_wilcoxon:.3g}", "p (Holm)": f"{c.p_holm:.3g}",
+    } for c in comparisons]).set_index("a - b") if comparisons else pd.DataFrame()
+    caption = (f"Paired comparisons on {METRIC_LABELS.get(metric, metric)} by seed: paired t-test with 95% t CI of "
+               "the mean difference; d_z = mean(diff) / sd(diff) with ddof = 1; exact sign-flip permutation and "
+               "exact Wilcoxon signed-rank p; Holm correction across the rows of this table."
+               + (" Warning: " + "; ".join(warns) + "." if warns else ""))
+    return Table(f"comparisons_{metric}", caption, frame)
+
+
+def correlation_table(correlations: pd.DataFrame, pvalues: pd.DataFrame | None = None) -> Table:
+    """Spearman rho between score tables (square frames indexed by score name)."""
+    frame = correlations.map(lambda v: f"{v:+.3f}")
+    if pvalues is not None:
+        frame = frame.combine(pvalues, lambda a, p: a.str.cat(p.map(lambda x: f" (p={x:.2g})"), sep=""))
+    return Table("score_correlations", "Spearman rank correlation between scores over all training scenarios "
+                 "(p-values in parentheses).", frame)

@@ -1,0 +1,55 @@
+import numpy as np
+import pandas as pd
+import pytest
+
+from gradcurriculum.experiments.tables import comparisons_table, correlation_table, metrics_table, per_seed_table
+
+SEEDS = [3407, 42, 2024]
+
+
+@pytest.fixture
+def results():
+    rng = np.random.default_rng(0)
+    rows = []
+    for m, base in [("uniform", 1.5), ("tracin", 1.3), ("metadata", 1.45)]:
+        for s in SEEDS:
+            for metric, scale in [("plan_ade", 1.0), ("plan_fde", 3.0)]:
+                rows.append({"method": m, "seed": s, "metric": metric,
+                             "value": base * scale + rng.normal(0, 0.02)})
+    return pd.DataFrame(rows)
+
+
+def test_metrics_table_bolds_the_lowest_mean(results):
+    t = metrics_table(results)
+    md = t.to_markdown()
+    means = results[results.metric == "plan_ade"].groupby("method")["value"].mean()
+    best = means.idxmin()
+    assert best == "tracin"
+    line = next(ln for ln in md.splitlines() if ln.startswith(f"| {best}"))
+    assert line.count("**") == 4, "best planADE and planFDE are bold"
+    assert "ddof = 0" in md and "CV (planADE)" in md
+    std = results[(results.metric == "plan_ade") & (results.method == "uniform")]["value"].std(ddof=0)
+    assert f"± {std:.3f}" in md
+
+
+def test_latex_is_booktabs_with_caption(results):
+    tex = metrics_table(results).to_latex()
+    assert "\\toprule" in tex and "\\midrule" in tex and "\\bottomrule" in tex
+    assert "\\textbf{" in tex and "\\caption{" in tex and "$\\pm$" in tex
+
+
+def test_per_seed_and_comparisons(results, tmp_path):
+    t = per_seed_table(results)
+    assert list(t.frame.columns) == [f"seed {s}" for s in sorted(SEEDS)]
+    c = comparisons_table(results, vs="uniform")
+    assert list(c.frame.index) == ["tracin - uniform", "metadata - uniform"]
+    assert "Warning" in c.caption and "ddof = 1" in c.caption
+    paths = c.write(tmp_path)
+    assert [p.suffix for p in paths] == [".md", ".tex"] and all(p.stat().st_size > 100 for p in paths)
+
+
+def test_correlation_table():
+    rho = pd.DataFrame([[1.0, -0.014], [-0.014, 1.0]], index=["tracin", "meta"], columns=["tracin", "meta"])
+    p = pd.DataFrame([[0.0, 0.31], [0.31, 0.0]], index=rho.index, columns=rho.columns)
+    md = correlation_table(rho, p).to_markdown()
+    assert "-0.014 (p=0.31)" in md
