@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
 from gradcurriculum.scenario.contract import GREEN, NUM_FUTURE, NUM_PAST, PEDESTRIAN, RED, VEHICLE
 from gradcurriculum.scenario.features import WorldScene, extract_features
 

@@ -156,11 +156,178 @@ def data_show(
 
 
 # --- model / train / evaluate (training) ---
+model_app = typer.Typer(help="Inspect planner presets.", no_args_is_help=True)
+app.add_typer(model_app, name="model")
+
+
+@model_app.command("info")
+def model_info(
+    preset: str = typer.Option("paper", "--preset", help="Planner preset (paper, cpu, tiny, ...)."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """Trainable parameters per component of a planner preset, and the total."""
+    from gradcurriculum.planner.config import PRESETS
+    from gradcurriculum.planner.model import build_model, parameter_counts
+
+    if preset not in PRESETS:
+        _fail(f"unknown planner preset {preset!r}; known: {sorted(PRESETS)}")
+    counts = parameter_counts(build_model(preset))
+    if as_json:
+        _echo_json({"preset": preset, "parameters": counts})
+        return
+    typer.echo(f"planner preset {preset!r}")
+    for name, n in counts.items():
+        typer.echo(f"  {name:<16} {n:>12,}")
+
+
+@app.command("train", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def train_cmd(
+    ctx: typer.Context,
+    data: Path = typer.Option(None, "--data", help="Scenario store with train and val splits."),
+    preset: str = typer.Option(None, "--preset", help="Planner preset (paper, cpu, tiny)."),
+    seed: int = typer.Option(None, "--seed", help="Seed: same seed = same initial weights and data order."),
+    out: Path = typer.Option(None, "--out", help="Run directory (resumed if unfinished, skipped if DONE)."),
+    epochs: int = typer.Option(None, "--epochs", help="Number of epochs (default: the schedule's)."),
+    schedule: str = typer.Option("paper", "--schedule", help="Schedule preset (paper, release) or a YAML config."),
+) -> None:
+    """Train GameFormer; extra arguments are key=value config overrides (e.g. batch_size=4 devices=2)."""
+    from gradcurriculum.config import ConfigError, load_config
+    from gradcurriculum.scenario.store import StoreError
+    from gradcurriculum.training import CheckpointError, NonFiniteLossError, RunDirError, train
+
+    overrides = [f"{k}={v}" for k, v in
+                 (("data", data), ("preset", preset), ("seed", seed), ("out", out), ("epochs", epochs))
+                 if v is not None]
+    try:
+        cfg = load_config(schedule, [*overrides, *ctx.args])
+        result = train(cfg)
+    except (ConfigError, StoreError, CheckpointError, RunDirError, NonFiniteLossError) as e:
+        _fail(str(e))
+    if result.skipped:
+        typer.echo(f"{result.run_dir} is DONE already; nothing recomputed")
+    best = "n/a" if result.best_val_loss is None else f"{result.best_val_loss:.4f}"
+    typer.echo(f"best epoch {result.best_epoch} (val loss {best}); checkpoint {result.best_checkpoint}")
+
+
+@app.command("evaluate")
+def evaluate_cmd(
+    ckpt: Path = typer.Option(..., "--ckpt", help="A checkpoint (best.ckpt or checkpoints/epoch=EE.ckpt)."),
+    data: Path = typer.Option(..., "--data", help="Scenario store."),
+    split: str = typer.Option("val", "--split", help="Split to evaluate (train, val, test)."),
+    preset: str = typer.Option(None, "--preset", help="Refuse a checkpoint of another planner preset."),
+    batch_size: int = typer.Option(32, "--batch-size", help="Scenarios per forward pass."),
+    as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+) -> None:
+    """Dataset-level loss and open-loop metrics (planning per scenario, prediction per valid neighbour)."""
+    from gradcurriculum.scenario.store import StoreError
+    from gradcurriculum.training import CheckpointError, evaluate
+
+    try:
+        result = evaluate(ckpt, data, split=split, batch_size=batch_size, preset=preset)
+    except (CheckpointError, StoreError) as e:
+        _fail(str(e))
+    if as_json:
+        _echo_json(result)
+        return
+    typer.echo(f"{ckpt} (preset {result['preset']}, epoch {result['epoch']}) on {split}: "
+               f"{result['num_scenarios']} scenarios")
+    for k, v in result.items():
+        if isinstance(v, float):
+            typer.echo(f"  {k:<18} {v:.4f}")
 # --- end training ---
 
 
 # --- real data import (sources) ---
+@data_app.command("import-scenarionet")
+def data_import_scenarionet(
+    src_dir: Path = typer.Argument(..., help="ScenarioNet database folder (scenario pickles)."),
+    out: Path = typer.Option(..., "--out", help="Store directory to create."),
+    stride: float = typer.Option(None, help="Seconds between window starts (default: one window per scenario)."),
+    split: str = typer.Option("train", help="Split written to the manifest."),
+    skip_invalid: bool = typer.Option(False, help="Skip bad files (each one is reported) instead of stopping."),
+    workers: int = typer.Option(2, help="Worker processes."),
+    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+) -> None:
+    """Import ScenarioNet / MetaDrive scenarios (restricted unpickler; 2 s + 8 s windows at 10 Hz)."""
+    from gradcurriculum.scenario.sources.scenarionet import ScenarioNetError, import_scenarionet_dir
+
+    try:
+        report = import_scenarionet_dir(src_dir, out, stride, split, skip_invalid, workers, overwrite)
+    except (ScenarioNetError, FileNotFoundError, FileExistsError) as e:
+        _fail(str(e))
+    _report_source_import(report, out)
+
+
+@data_app.command("import-av2")
+def data_import_av2(
+    src_dir: Path = typer.Argument(..., help="Root holding Argoverse 2 motion-forecasting scenario directories."),
+    out: Path = typer.Option(..., "--out", help="Store directory to create."),
+    split: str = typer.Option("train", help="Split written to the manifest."),
+    skip_invalid: bool = typer.Option(False, help="Skip bad scenarios (each one is reported) instead of stopping."),
+    workers: int = typer.Option(2, help="Worker processes."),
+    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+) -> None:
+    """Import Argoverse 2 motion-forecasting scenarios (present at step 29: 2 s history + 8 s future)."""
+    from gradcurriculum.scenario.sources.argoverse2 import Av2Error, import_av2_dir
+
+    try:
+        report = import_av2_dir(src_dir, out, split, skip_invalid, workers, overwrite)
+    except (Av2Error, FileNotFoundError, FileExistsError) as e:
+        _fail(str(e))
+    _report_source_import(report, out)
+
+
+def _report_source_import(report, out: Path) -> None:
+    for msg in report.skipped:
+        typer.secho(f"skipped: {msg}", fg=typer.colors.YELLOW, err=True)
+    skipped = len(report.skipped)
+    typer.echo(f"imported {report.written} scenarios from {report.files} inputs to {out}; skipped {skipped}")
 # --- end sources ---
+
+
+# --- nuplan import ---
+@data_app.command("import-nuplan")
+def data_import_nuplan(
+    db: list[Path] = typer.Option(..., "--db", help="Directory of nuPlan .db logs, or .db files (repeatable)."),
+    maps: Path = typer.Option(..., "--maps", help="nuPlan maps root (holds nuplan-maps-v1.0.json)."),
+    out: Path = typer.Option(..., "--out", help="Store directory to create."),
+    types: str = typer.Option(
+        "gameformer14", "--types", help="gameformer14 | all (every tagged type) | comma-separated tags ('unknown' "
+        "adds untagged anchors)."
+    ),
+    per_type: int = typer.Option(None, "--per-type", help="At most N per type (equispaced unless --shuffle)."),
+    limit: int = typer.Option(None, "--limit", help="At most N scenarios in total ('unknown' dropped first)."),
+    min_spacing: float = typer.Option(None, "--min-spacing", help="[s] Min. time between anchors (type, log)."),
+    shuffle: bool = typer.Option(False, "--shuffle", help="Sample randomly (seeded) instead of equispaced."),
+    seed: int = typer.Option(0, "--seed", help="Seed for --shuffle."),
+    workers: int = typer.Option(2, "--workers", help="Worker processes (logs are converted in parallel)."),
+    skip_invalid: bool = typer.Option(False, "--skip-invalid", help="Skip bad logs/maps/scenarios (each reported)."),
+    npz_out: Path = typer.Option(None, "--npz-out", help="Also write GameFormer-Planner .npz files here."),
+    map_version: str = typer.Option("nuplan-maps-v1.0", "--map-version", help="Maps metadata (<root>/<name>.json)."),
+    split: str = typer.Option("train", "--split", help="Split recorded in the manifest."),
+    keep_invalid_goals: bool = typer.Option(False, "--keep-invalid-goals", help="Keep scenes without a goal pose."),
+    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+) -> None:
+    """Convert nuPlan logs (.db) + maps (.gpkg) into a store, GameFormer features (devkit scenario selection)."""
+    from gradcurriculum.scenario.sources.nuplan import import_nuplan
+
+    try:
+        report = import_nuplan(
+            db, maps, out, types=types, per_type=per_type, limit=limit, min_spacing_s=min_spacing, shuffle=shuffle,
+            seed=seed, remove_invalid_goals=not keep_invalid_goals, workers=workers, skip_invalid=skip_invalid,
+            npz_out=npz_out, overwrite=overwrite, map_version=map_version, split=split,
+        )
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
+        _fail(str(e))
+    for msg in report.skipped:
+        typer.secho(f"skipped: {msg}", fg=typer.colors.YELLOW, err=True)
+    typer.echo(
+        f"imported {report.written} scenarios from {report.logs} log(s) to {out} ({report.candidates} candidates, "
+        f"{report.selected} selected); skipped {len(report.skipped)}"
+    )
+    for t, n in sorted(report.by_type.items()):
+        typer.echo(f"  {t:<58}{n:>8}")
+# --- end nuplan ---
 
 
 def main() -> None:  # pragma: no cover - console entry point
