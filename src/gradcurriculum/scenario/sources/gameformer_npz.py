@@ -20,8 +20,6 @@ from __future__ import annotations
 import shutil
 import zipfile
 from collections.abc import Iterator
-from dataclasses import dataclass
-from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +27,8 @@ from tqdm import tqdm
 
 from gradcurriculum.io import publish_dir, temp_dir_beside
 from gradcurriculum.scenario.contract import FIELD_BY_NAME, FIELDS, NPZ_KEYS, validate_sample
-from gradcurriculum.scenario.store import ScenarioStore, StoreWriter
+from gradcurriculum.scenario.sources._import import SourceImportReport, run_import
+from gradcurriculum.scenario.store import ScenarioStore
 
 SOURCE = "gameformer_npz"
 _STRING_KEYS = ("map_name", "token")
@@ -113,15 +112,9 @@ def find_npz_files(src_dir: str | Path, split_from_subdirs: bool = False) -> lis
 def _read_or_error(item: tuple[Path, str]):
     path, split = item
     try:
-        return read_npz(path, split), None
+        return [read_npz(path, split)], None
     except NpzError as e:
         return None, str(e)
-
-
-@dataclass
-class ImportReport:
-    written: int
-    skipped: list[str]  # one message per skipped file: file, field, what was expected
 
 
 def import_npz_dir(
@@ -132,30 +125,14 @@ def import_npz_dir(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
-) -> ImportReport:
+) -> SourceImportReport:
     """Convert a directory of GameFormer ``.npz`` files into a store.
 
     Without ``skip_invalid`` the first bad file raises NpzError and no store is written.
     """
     files = find_npz_files(src_dir, split_from_subdirs)
-    skipped: list[str] = []
-    with StoreWriter(out_dir, overwrite=overwrite) as writer:
-        pool = Pool(workers) if workers > 1 else None
-        try:
-            results = pool.imap(_read_or_error, files, chunksize=16) if pool else map(_read_or_error, files)
-            for result, error in tqdm(results, total=len(files), desc="import npz", disable=not progress):
-                if error is not None:
-                    if not skip_invalid:
-                        raise NpzError(error)
-                    skipped.append(error)
-                    continue
-                writer.add(*result)
-            if len(writer) == 0:
-                raise NpzError(f"{src_dir}: every .npz file was invalid; no store written")
-        finally:
-            if pool:
-                pool.terminate()
-    return ImportReport(written=len(files) - len(skipped), skipped=skipped)
+    return run_import(files, _read_or_error, out_dir, NpzError, "import npz", skip_invalid, workers, overwrite,
+                      progress)
 
 
 def sample_to_npz_arrays(sample: dict[str, np.ndarray], map_name: str, token: str) -> dict[str, np.ndarray]:
