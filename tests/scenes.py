@@ -71,3 +71,9 @@ def make_items(n: int, seed: int = 0, split: str = "train"):
             "scenario_type": ["a", "b"][i % 2], "split": split, "token": token,
         }))
     return items
+
+
+def tiny_overrides(store, out, *extra: str) -> list[str]:
+    """Overrides that train the tiny planner on a small store in about a second per epoch."""
+    return [f"data={store}", f"out={out}", "preset=tiny", "seed=7", "epochs=2", "batch_size=4", "accumulate=1",
+            "lr=1e-3", "lr_step_epochs=1", "progress_bar=false", "accelerator=cpu", *extra]

@@ -330,6 +330,71 @@ def data_import_nuplan(
 # --- end nuplan ---
 
 
+# --- experiments ---
+experiment_app = typer.Typer(help="Run and inspect grids of methods x seeds.", no_args_is_help=True)
+app.add_typer(experiment_app, name="experiment")
+
+
+@experiment_app.command("run", context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def experiment_run(
+    ctx: typer.Context,
+    data: Path = typer.Option(..., "--data", help="Scenario store with train and val splits."),
+    out: Path = typer.Option(..., "--out", help="Grid directory (runs/<grid>)."),
+    preset: str = typer.Option("demo", help="Grid preset: tiny (tests), demo (2-core CPU), cpu (hours), paper (GPUs)."),
+    methods: str = typer.Option(None, help="Comma-separated methods (default: the paper's set plus both TracIn signs)."),
+    seeds: str = typer.Option(None, help="Comma-separated seeds (default 3407,42,2024)."),
+    backend: str = typer.Option("local", help="local (process pool) or ray."),
+    address: str = typer.Option(None, help="Ray cluster address (default: start a local Ray instance)."),
+) -> None:
+    """Train every method x seed (idempotent: DONE runs are skipped, others resume) and write results.parquet.
+
+    Extra key=value arguments override grid fields (max_parallel=2, e_warm=2, tracin_engine=loop, ...);
+    with the prefix train. they override training fields of every run (train.epochs=5, train.lr=3e-4).
+    """
+    from gradcurriculum.config import ConfigError
+    from gradcurriculum.experiments.grid import GridError, load_grid_config, run_grid
+
+    overrides = [f"data={data}", f"out={out}", f"backend={backend}", *ctx.args]
+    if methods:
+        overrides.append(f"methods=[{methods}]")
+    if seeds:
+        overrides.append(f"seeds=[{seeds}]")
+    if address:
+        overrides.append(f"address={address}")
+    try:
+        result = run_grid(load_grid_config(preset, overrides))
+    except (ConfigError, GridError) as e:
+        _fail(str(e))
+    _print_grid_result(result)
+
+
+def _print_grid_result(result) -> None:
+    counts = {}
+    for o in result.outcomes:
+        counts[o.status] = counts.get(o.status, 0) + 1
+    typer.echo(f"grid {result.out}: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
+               + f" in {result.wall_s:.0f} s")
+    for o in result.failed:
+        typer.secho(f"failed: {o.method} seed={o.seed}: {o.error}", fg=typer.colors.RED, err=True)
+    if len(result.results):
+        table = result.results.pivot_table(index="method", columns="metric", values="value", aggfunc="mean")
+        typer.echo("\nmean over seeds (best-validation-loss epoch):\n" + table.round(3).to_string())
+
+
+@experiment_app.command("status")
+def experiment_status(out: Path = typer.Argument(..., help="Grid directory.")) -> None:
+    """Which runs are done, failed, partial (will resume) or pending."""
+    from gradcurriculum.experiments.grid import GridError, grid_status
+
+    try:
+        status = grid_status(out)
+    except GridError as e:
+        _fail(str(e))
+    typer.echo(status.to_string(index=False))
+    typer.echo("\n" + ", ".join(f"{n} {s}" for s, n in status["state"].value_counts().items()))
+# --- end experiments ---
+
+
 def main() -> None:  # pragma: no cover - console entry point
     app(prog_name="gradcurriculum")
 

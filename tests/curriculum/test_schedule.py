@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from gradcurriculum.curriculum.schedule import Schedule, effective_sample_size, weight_summary
+from gradcurriculum.curriculum.schedule import Schedule, effective_sample_size
+from gradcurriculum.training.weighting import weight_summary
 
 
 def test_phase_boundaries_paper_defaults():
@@ -25,7 +26,7 @@ def test_n_eff_of_paper_setting_uniform_scores():
 def test_uniform_weights_n_eff_is_n_and_summary():
     assert effective_sample_size(np.ones(37)) == pytest.approx(37)
     summary = weight_summary(np.array([1.0, 1.0, 3.0, 3.0]))
-    assert summary["n_eff"] == pytest.approx(64 / 20) and summary["w_median"] == 2.0
+    assert summary["n_eff"] == pytest.approx(64 / 20) and summary["w_q50"] == 2.0
 
 
 def test_bad_schedule_and_scores():

@@ -43,14 +43,3 @@ def effective_sample_size(weights: np.ndarray) -> float:
     """n_eff = (sum w)^2 / sum w^2 (Kish); equals n for uniform weights."""
     w = np.asarray(weights, dtype=np.float64)
     return float(w.sum() ** 2 / np.square(w).sum())
-
-
-def weight_summary(weights: np.ndarray) -> dict[str, float]:
-    """What the trainer logs each epoch: the weight distribution and n_eff / n."""
-    w = np.asarray(weights, dtype=np.float64)
-    q = np.quantile(w, [0.05, 0.25, 0.5, 0.75, 0.95])
-    return {
-        "w_min": float(w.min()), "w_mean": float(w.mean()), "w_max": float(w.max()),
-        "w_q05": float(q[0]), "w_q25": float(q[1]), "w_median": float(q[2]), "w_q75": float(q[3]),
-        "w_q95": float(q[4]), "n_eff": effective_sample_size(w), "n_eff_ratio": effective_sample_size(w) / len(w),
-    }

@@ -230,9 +230,10 @@ class ScenarioDataset(torch.utils.data.Dataset):
     ``collate_fn=ScenarioDataset.collate`` (identity) with a batch sampler.
     """
 
-    def __init__(self, store: ScenarioStore | str | Path, split: str | None = "train"):
+    def __init__(self, store: ScenarioStore | str | Path, split: str | None = "train", rows: np.ndarray | None = None):
+        """All rows of ``split`` (every row if None), or exactly ``rows`` (store rows) when given."""
         self.store = store if isinstance(store, ScenarioStore) else ScenarioStore(store)
-        self.rows = self.store.rows(split)
+        self.rows = self.store.rows(split) if rows is None else np.asarray(rows, dtype=np.int64)
         if len(self.rows) == 0:
             raise StoreError(f"{self.store.root}: no scenarios in split {split!r}")
 

@@ -1,0 +1,444 @@
+"""The experiment grid: methods x seeds on one dataset, as idempotent, resumable runs.
+
+    runs/<grid>/grid.yaml                    the grid's configuration (a rerun must match it)
+    runs/<grid>/<method>/seed=<s>/           one training run (config.yaml, metrics.jsonl, best.ckpt, DONE)
+    runs/<grid>/scores/<score>.parquet       scores from the reference run, computed once, shared
+    runs/<grid>/results.parquet              one row per run x metric (method, seed, metric, value, ...)
+    runs/<grid>/curves.parquet               one row per run x epoch x metric (validation curves)
+
+``run_grid`` reads top to bottom: the reference run (the uniform baseline of the first seed,
+or a given checkpoint), the scores the methods need, every other run through a launcher
+(a local process pool, or Ray), then the tidy tables. A run with ``DONE`` is skipped; a run
+without it resumes from its last checkpoint; a failed run is recorded in ``FAILED`` and
+does not stop the others.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from gradcurriculum.config import ConfigError, parse_overrides
+from gradcurriculum.experiments.methods import DEFAULT_METHODS, build_weighting, get_method
+from gradcurriculum.io import write_bytes_atomic, write_text_atomic
+
+DEFAULT_SEEDS = (3407, 42, 2024)
+# Results metric -> metrics.jsonl key. pred_ade / pred_fde are computed as the release reports them
+# (oracle best mode, absent steps counted as zero error) so they compare with the paper; the
+# top-scored mode with proper masking is kept beside them.
+METRICS = {
+    "plan_ade": "val_plan_ade", "plan_fde": "val_plan_fde", "plan_ahe": "val_plan_ahe", "plan_fhe": "val_plan_fhe",
+    "pred_ade": "val_pred_ade_release", "pred_fde": "val_pred_fde_release",
+    "pred_ade_top": "val_pred_ade_top", "pred_fde_top": "val_pred_fde_top", "val_loss": "val_loss",
+}
+BACKENDS = ("local", "ray")
+
+
+@dataclass
+class GridConfig:
+    data: str = "???"  # scenario store (train + val)
+    out: str = "???"  # grid directory
+    preset: str = "tiny"  # grid preset (GRID_PRESETS): planner size, epochs, schedule, data size
+    methods: list[str] = field(default_factory=lambda: list(DEFAULT_METHODS))
+    seeds: list[int] = field(default_factory=lambda: list(DEFAULT_SEEDS))
+    backend: str = "local"  # local | ray
+    address: str | None = None  # Ray cluster address (None: start a local Ray instance)
+    max_parallel: int = 0  # concurrent runs (0: cores // threads_per_run, at least 1)
+    threads_per_run: int = 1  # torch threads of each run
+    reference_ckpt: str | None = None  # score from this checkpoint instead of the uniform first-seed run
+    # Curriculum (method.md section 3)
+    e_warm: int = 3
+    e_ramp: int = 8
+    w_max: float = 3.0
+    mechanism: str = "loss"  # loss | sampling
+    spl_start_fraction: float = 0.5
+    # Valuation
+    tracin_engine: str = "jvp"
+    tracin_params: str = "all"
+    tracin_checkpoints: str = "best"  # best: single checkpoint (the paper) | all: TracInCP over epoch checkpoints
+    # Training: overrides applied on top of the preset's (key=value, as for `gradcurriculum train`)
+    train: list[str] = field(default_factory=list)
+    progress: bool = True
+
+
+# What each preset sets: train overrides and curriculum/grid fields. The data size belongs to the
+# dataset (`data synth`); `demo` documents the size it is tuned for.
+GRID_PRESETS: dict[str, dict] = {
+    # Seconds per run: for tests.
+    "tiny": {"train": ["preset=tiny", "epochs=3", "batch_size=4", "accumulate=1", "lr=1e-3", "lr_step_epochs=2"],
+             "e_warm": 1, "e_ramp": 2},
+    # The main job on a 2-core CPU (about 15 minutes for the whole grid on 1,200 + 300 scenarios).
+    "demo": {"train": ["preset=demo", "epochs=8", "batch_size=16", "accumulate=1", "lr=1e-3", "lr_step_epochs=3",
+                       "weight_decay=1e-4"],
+             "e_warm": 2, "e_ramp": 5},
+    # A serious CPU experiment (hours): the cpu planner, the paper's schedule compressed to 12 epochs.
+    "cpu": {"train": ["preset=cpu", "epochs=12", "batch_size=16", "accumulate=2", "lr=5e-4", "lr_step_epochs=4"],
+            "e_warm": 2, "e_ramp": 6},
+    # The paper: GameFormer 9.96M, 20 epochs, AdamW 1e-4 / 1e-4, x0.5 every 5, 8 x 4, FP16 on GPUs.
+    "paper": {"train": ["preset=paper", "epochs=20", "batch_size=8", "accumulate=4", "lr=1e-4",
+                        "lr_step_epochs=5", "precision=16-mixed"],
+              "e_warm": 3, "e_ramp": 8},
+}
+
+
+class GridError(ValueError):
+    """A grid that cannot run as asked (unknown method, config mismatch, bad scores)."""
+
+
+def load_grid_config(preset: str = "tiny", overrides: list[str] | None = None) -> GridConfig:
+    """Defaults <- preset <- ``key=value`` overrides, type-checked by OmegaConf.
+
+    ``train.KEY=VALUE`` overrides are appended to the preset's training overrides.
+    """
+    if preset not in GRID_PRESETS:
+        raise ConfigError(f"unknown grid preset {preset!r}; presets: {sorted(GRID_PRESETS)}")
+    base = OmegaConf.structured(GridConfig)
+    overrides = list(overrides or [])
+    train_extra = [o.removeprefix("train.") for o in overrides if o.startswith("train.")]
+    grid_overrides = [o for o in overrides if not o.startswith("train.")]
+    preset_fields = {**GRID_PRESETS[preset]}
+    preset_fields["train"] = [*preset_fields.get("train", []), *train_extra]  # later keys win in load_config
+    try:
+        cfg = OmegaConf.merge(base, {"preset": preset, **preset_fields}, parse_overrides(grid_overrides))
+    except OmegaConfBaseException as e:
+        raise ConfigError(f"grid config: {str(e).splitlines()[0]}") from None
+    cfg = OmegaConf.to_object(cfg)
+    for m in cfg.methods:
+        try:
+            get_method(m)
+        except ValueError as e:
+            raise GridError(str(e)) from None
+    if cfg.backend not in BACKENDS:
+        raise ConfigError(f"key 'backend': {cfg.backend!r} is not one of {BACKENDS}")
+    if cfg.data == "???" or cfg.out == "???":
+        raise ConfigError("keys 'data' and 'out' are required")
+    if len(set(cfg.seeds)) != len(cfg.seeds) or not cfg.seeds:
+        raise ConfigError(f"key 'seeds': need distinct seeds, got {cfg.seeds}")
+    return cfg
+
+
+# --- one run -------------------------------------------------------------------------------
+
+
+@dataclass
+class RunSpec:
+    """Everything a worker needs for one run (plain data, so it pickles to any process or node)."""
+
+    method: str
+    seed: int
+    run_dir: str
+    train_overrides: list[str]
+    score_files: dict[str, str]  # score name -> parquet path
+    data: str
+    e_warm: int
+    e_ramp: int
+    w_max: float
+    mechanism: str
+    spl_start_fraction: float
+    threads: int
+
+
+@dataclass
+class RunOutcome:
+    method: str
+    seed: int
+    status: str  # done | skipped | failed
+    wall_s: float
+    error: str | None = None
+
+
+def run_dir_of(out: str | Path, method: str, seed: int) -> Path:
+    return Path(out) / method / f"seed={seed}"
+
+
+def execute_run(spec: RunSpec) -> RunOutcome:
+    """Train one run (or skip it if DONE, or resume it); never raises: failures are outcomes."""
+    import torch
+
+    from gradcurriculum.config import load_config
+    from gradcurriculum.curriculum.schedule import Schedule
+    from gradcurriculum.scenario.store import ScenarioStore
+    from gradcurriculum.training import train
+    from gradcurriculum.valuation.scores import load_scores
+
+    t0 = time.time()
+    run_dir = Path(spec.run_dir)
+    failed = run_dir / "FAILED"
+    try:
+        torch.set_num_threads(spec.threads)
+        if (run_dir / "DONE").exists():
+            return RunOutcome(spec.method, spec.seed, "skipped", 0.0)
+        store = ScenarioStore(spec.data)
+        scores = {name: load_scores(path, store).series("score_norm") for name, path in spec.score_files.items()}
+        weighting = build_weighting(get_method(spec.method), scores, Schedule(spec.e_warm, spec.e_ramp, spec.w_max),
+                                    spec.mechanism, seed=spec.seed, spl_start_fraction=spec.spl_start_fraction)
+        cfg = load_config("paper", [*spec.train_overrides, f"data={spec.data}", f"out={run_dir}",
+                                    f"seed={spec.seed}", f"weighting={spec.mechanism}", "progress_bar=false"])
+        failed.unlink(missing_ok=True)
+        train(cfg, weighting)
+        return RunOutcome(spec.method, spec.seed, "done", time.time() - t0)
+    except Exception as e:  # noqa: BLE001 - a failed run is reported, the grid goes on
+        message = f"{type(e).__name__}: {e}"
+        try:
+            write_text_atomic(failed, message + "\n\n" + traceback.format_exc())
+        except OSError:
+            pass
+        return RunOutcome(spec.method, spec.seed, "failed", time.time() - t0, message)
+
+
+# --- launchers -----------------------------------------------------------------------------
+
+
+def launch_local(specs: list[RunSpec], max_parallel: int, progress: bool = True) -> list[RunOutcome]:
+    """A process pool (spawned, so each run owns its torch threads); outcomes in completion order."""
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    if not specs:
+        return []
+    if max_parallel <= 1 or len(specs) == 1:
+        return [execute_run(s) for s in tqdm(specs, desc="runs", disable=not progress)]
+    outcomes = []
+    with ProcessPoolExecutor(max_parallel, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(execute_run, s) for s in specs]
+        for f in tqdm(as_completed(futures), total=len(futures), desc="runs", disable=not progress):
+            outcomes.append(f.result())
+    return outcomes
+
+
+def launch_ray(specs: list[RunSpec], address: str | None, threads: int, progress: bool = True) -> list[RunOutcome]:
+    """One Ray task per run (one GPU each where the cluster has GPUs)."""
+    try:
+        import ray
+    except ImportError:
+        raise GridError("backend 'ray' needs Ray: pip install 'gradcurriculum[ray]'") from None
+    from tqdm import tqdm
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                 **({} if address else {"num_cpus": os.cpu_count()}))
+    try:
+        gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
+        task = ray.remote(num_cpus=threads, num_gpus=gpus, max_retries=0)(execute_run)
+        pending = [task.remote(s) for s in specs]
+        outcomes = []
+        with tqdm(total=len(pending), desc="runs (ray)", disable=not progress) as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                outcomes.extend(ray.get(done))
+                bar.update(len(done))
+        return outcomes
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def launch(specs: list[RunSpec], cfg: GridConfig) -> list[RunOutcome]:
+    if cfg.backend == "ray":
+        return launch_ray(specs, cfg.address, cfg.threads_per_run, cfg.progress)
+    return launch_local(specs, parallelism(cfg), cfg.progress)
+
+
+def parallelism(cfg: GridConfig) -> int:
+    return cfg.max_parallel or max(1, (os.cpu_count() or 1) // cfg.threads_per_run)
+
+
+# --- the grid ------------------------------------------------------------------------------
+
+
+@dataclass
+class GridResult:
+    out: Path
+    outcomes: list[RunOutcome]
+    results: pd.DataFrame
+    curves: pd.DataFrame
+    wall_s: float
+
+    @property
+    def failed(self) -> list[RunOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+
+def _grid_identity(cfg: GridConfig) -> dict:
+    """The fields that decide what the grid's runs compute (methods and seeds may grow)."""
+    d = dataclasses.asdict(cfg)
+    for k in ("methods", "seeds", "backend", "address", "max_parallel", "threads_per_run", "progress", "out"):
+        d.pop(k)
+    return d
+
+
+def check_grid_dir(cfg: GridConfig) -> None:
+    """Refuse a grid directory made with another configuration; record this one otherwise."""
+    out = Path(cfg.out)
+    path = out / "grid.yaml"
+    mine = _grid_identity(cfg)
+    if path.exists():
+        theirs = {k: v for k, v in OmegaConf.to_container(OmegaConf.load(path)).items() if k in mine}
+        theirs = {**mine, **theirs}
+        diff = sorted(k for k in mine if theirs.get(k) != mine[k])
+        if diff:
+            details = "; ".join(f"{k}: {theirs.get(k)!r} there, {mine[k]!r} asked" for k in diff)
+            raise GridError(f"{out} holds a grid with another configuration ({details}); use a new --out")
+    write_text_atomic(path, OmegaConf.to_yaml(OmegaConf.structured(cfg)))
+
+
+def _spec(cfg: GridConfig, method: str, seed: int, score_files: dict[str, str], run_dir: Path | None = None) -> RunSpec:
+    return RunSpec(method, seed, str(run_dir or run_dir_of(cfg.out, method, seed)), list(cfg.train), score_files,
+                   str(cfg.data), cfg.e_warm, cfg.e_ramp, cfg.w_max, cfg.mechanism, cfg.spl_start_fraction,
+                   cfg.threads_per_run)
+
+
+def needed_scores(methods: list[str]) -> set[str]:
+    need = {get_method(m).score for m in methods} - {None}
+    if "hybrid" in need:
+        need |= {"tracin", "metadata"}
+    return need
+
+
+def reference_checkpoint(cfg: GridConfig, need: set[str]) -> tuple[Path | None, list[RunOutcome]]:
+    """The checkpoint scores come from: given, or the uniform run of the first seed (trained first)."""
+    if not need - {"metadata"}:
+        return None, []
+    if cfg.reference_ckpt:
+        return Path(cfg.reference_ckpt), []
+    ref_dir = run_dir_of(cfg.out, "uniform", cfg.seeds[0]) if "uniform" in cfg.methods else \
+        Path(cfg.out) / "reference" / f"seed={cfg.seeds[0]}"
+    outcome = execute_run(_spec(cfg, "uniform", cfg.seeds[0], {}, ref_dir))
+    if outcome.status == "failed":
+        raise GridError(f"the reference run {ref_dir} failed ({outcome.error}); no scores, no curricula")
+    return ref_dir / "best.ckpt", [outcome]
+
+
+def compute_scores(cfg: GridConfig, need: set[str], ckpt: Path | None) -> dict[str, str]:
+    """Score files under ``<out>/scores/``, each computed once (an existing file is checked and reused)."""
+    from gradcurriculum.scenario.store import ScenarioStore
+    from gradcurriculum.training import list_epoch_checkpoints
+    from gradcurriculum.valuation.hybrid import hybrid
+    from gradcurriculum.valuation.loss import score_loss
+    from gradcurriculum.valuation.metadata import score_metadata
+    from gradcurriculum.valuation.scores import load_scores, write_scores
+    from gradcurriculum.valuation.tracin import score_tracin
+
+    store = ScenarioStore(cfg.data)
+    score_dir = Path(cfg.out) / "scores"
+    files = {name: score_dir / f"{name}.parquet" for name in sorted(need)}
+
+    def reuse(name) -> bool:
+        if not files[name].exists():
+            return False
+        load_scores(files[name], store)  # raises if it does not cover this dataset's training split
+        return True
+
+    if "metadata" in need and not reuse("metadata"):
+        write_scores(score_metadata(store, progress=cfg.progress), files["metadata"])
+    if "tracin" in need and not reuse("tracin"):
+        ckpts = [ckpt] if cfg.tracin_checkpoints == "best" else \
+            [p for _, p in list_epoch_checkpoints(ckpt.parent / "checkpoints")]
+        write_scores(score_tracin(store, ckpts, engine=cfg.tracin_engine, params=cfg.tracin_params,
+                                  progress=cfg.progress), files["tracin"])
+    if "loss" in need and not reuse("loss"):
+        write_scores(score_loss(store, ckpt, progress=cfg.progress), files["loss"])
+    if "hybrid" in need and not reuse("hybrid"):
+        tables = [load_scores(files["tracin"], store), load_scores(files["metadata"], store)]
+        write_scores(hybrid(tables, names=["tracin", "metadata"]), files["hybrid"])
+    return {k: str(v) for k, v in files.items()}
+
+
+def run_grid(cfg: GridConfig) -> GridResult:
+    """Run (or resume, or skip) every method x seed of the grid and write the tidy tables."""
+    t0 = time.time()
+    Path(cfg.out).mkdir(parents=True, exist_ok=True)
+    check_grid_dir(cfg)
+    need = needed_scores(cfg.methods)
+
+    # 1. The reference model, and 2. the scores every curriculum reads (computed once, shared).
+    ckpt, outcomes = reference_checkpoint(cfg, need)
+    score_files = compute_scores(cfg, need, ckpt)
+
+    # 3. Every other run, through the launcher; DONE runs return at once, others resume.
+    done_already = {(o.method, o.seed) for o in outcomes}
+    specs = [_spec(cfg, m, s, {k: v for k, v in score_files.items() if k in needed_scores([m])})
+             for s in cfg.seeds for m in cfg.methods if (m, s) not in done_already]
+    outcomes += launch(specs, cfg)
+
+    # 4. The tidy tables.
+    results, curves = collect(cfg.out, cfg.methods, cfg.seeds)
+    write_table(results, Path(cfg.out) / "results.parquet")
+    write_table(curves, Path(cfg.out) / "curves.parquet")
+    return GridResult(Path(cfg.out), outcomes, results, curves, time.time() - t0)
+
+
+# --- results -------------------------------------------------------------------------------
+
+
+def read_metrics(run_dir: Path) -> list[dict]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def collect(out: str | Path, methods: list[str], seeds: list[int]) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """results: one row per finished run x metric at its best-validation-loss epoch; curves: every epoch."""
+    results, curves = [], []
+    for m in methods:
+        for s in seeds:
+            run_dir = run_dir_of(out, m, s)
+            if not (run_dir / "DONE").exists():
+                continue
+            rows = read_metrics(run_dir)
+            best = min(rows, key=lambda r: r["val_loss"] if r.get("val_loss") is not None else float("inf"))
+            wall = sum(r.get("wall_s", 0.0) for r in rows)
+            for metric, key in METRICS.items():
+                if best.get(key) is not None:
+                    results.append({"method": m, "seed": s, "metric": metric, "value": float(best[key]),
+                                    "best_epoch": int(best["epoch"]), "wall_time_s": wall})
+                curves += [{"method": m, "seed": s, "epoch": int(r["epoch"]), "metric": metric,
+                            "value": float(r[key])} for r in rows if r.get(key) is not None]
+    cols = ["method", "seed", "metric", "value", "best_epoch", "wall_time_s"]
+    return pd.DataFrame(results, columns=cols), pd.DataFrame(curves, columns=cols[:2] + ["epoch", "metric", "value"])
+
+
+def write_table(df: pd.DataFrame, path: Path) -> Path:
+    """Parquet written whole to a temporary file and renamed: a full disk leaves the old file intact."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    sink = pa.BufferOutputStream()
+    pq.write_table(pa.Table.from_pandas(df, preserve_index=False), sink)
+    return write_bytes_atomic(path, sink.getvalue().to_pybytes())
+
+
+def grid_status(out: str | Path) -> pd.DataFrame:
+    """Every run directory of a grid: done, failed (with the error), partial (epochs so far) or pending."""
+    out = Path(out)
+    if not (out / "grid.yaml").exists():
+        raise GridError(f"{out} is not a grid directory (no grid.yaml)")
+    cfg = OmegaConf.load(out / "grid.yaml")
+    rows = []
+    for m in cfg.methods:
+        for s in cfg.seeds:
+            d = run_dir_of(out, m, s)
+            epochs = len(read_metrics(d))
+            if (d / "DONE").exists():
+                state, note = "done", ""
+            elif (d / "FAILED").exists():
+                state, note = "failed", (d / "FAILED").read_text().splitlines()[0]
+            elif epochs:
+                state, note = "partial", "resumes from its last checkpoint"
+            else:
+                state, note = "pending", ""
+            rows.append({"method": m, "seed": int(s), "state": state, "epochs": epochs, "note": note})
+    return pd.DataFrame(rows)

@@ -1,0 +1,87 @@
+"""Planner hyper-parameters and the registry of named presets.
+
+``paper`` is the network the paper trains (9,962,979 trainable parameters, see
+``shared/reference/gameformer.md`` section 2); ``cpu`` trains on a 2-core laptop in tens of
+minutes over ~5k scenarios; ``tiny`` is for tests (a forward+backward of 4 scenarios in a
+small fraction of a second).
+
+The dataclass is plain (not frozen) so that OmegaConf can build a structured config from it
+and merge ``key=value`` overrides; ``get_preset`` therefore always returns a fresh copy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
+
+
+@dataclass
+class PlannerConfig:
+    d_model: int = 256  # width of every token
+    heads: int = 8  # attention heads (d_model must divide evenly)
+    ff: int = 1024  # feed-forward width inside transformer blocks
+    dropout: float = 0.1
+    encoder_layers: int = 3  # fusion transformer layers over the 236 scene tokens
+    levels: int = 2  # interaction levels k = 1..levels after level 0
+    modes: int = 6  # trajectory hypotheses per agent
+    num_predicted: int = NUM_PREDICTED  # neighbours decoded besides the ego (the nearest ones)
+    lstm_layers: int = 2  # ego and neighbour history encoders
+    point_hidden: int = 64  # polyline point MLP: F -> point_hidden -> point_hidden2 -> d_model
+    point_hidden2: int = 128
+    segment_points: int = 10  # polyline points max-pooled into one token
+    traj_hidden: int = 512  # Gaussian head, trajectory branch
+    score_hidden: int = 64  # Gaussian head, score branch
+    future_hidden: int = 64  # future encoder MLP 5 -> future_hidden -> d_model
+    plan_hidden: int = 256  # planning MLP 2*d_model -> plan_hidden -> horizon*2
+    horizon: int = NUM_FUTURE  # predicted steps at 0.1 s
+
+    def __post_init__(self):
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model={self.d_model} is not divisible by heads={self.heads}")
+        for name in ("encoder_layers", "modes", "lstm_layers", "segment_points", "horizon"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.levels < 0:
+            raise ValueError(f"levels must be >= 0, got {self.levels}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def num_agents(self) -> int:
+        """Decoded agents: the ego plus the predicted neighbours."""
+        return 1 + self.num_predicted
+
+
+PRESETS: dict[str, PlannerConfig] = {
+    # The paper's network: 3 encoder layers, 2 interaction levels.
+    "paper": PlannerConfig(),
+    # The paper's structure (two interaction levels) at 1/8 of its parameters and about 1/4 of
+    # its time per scenario: 20-35 scenarios/s on 2 CPU cores, so an epoch of 5k scenarios
+    # takes 3-4 minutes and a 10-epoch run about half an hour.
+    "cpu": PlannerConfig(
+        d_model=96, heads=4, ff=384, encoder_layers=2, levels=2, lstm_layers=1,
+        point_hidden=32, point_hidden2=64, traj_hidden=192, score_hidden=32, future_hidden=32, plan_hidden=96,
+    ),
+    # For tests: every code path (one interaction level), nothing of the width.
+    "tiny": PlannerConfig(
+        d_model=32, heads=2, ff=64, encoder_layers=1, levels=1,
+        point_hidden=16, point_hidden2=32, traj_hidden=64, score_hidden=16,
+        future_hidden=16, plan_hidden=32,
+    ),
+}
+
+
+def get_preset(name: str, **overrides) -> PlannerConfig:
+    """A fresh copy of a registered preset, with optional field overrides."""
+    if name not in PRESETS:
+        raise KeyError(f"unknown planner preset {name!r}; known: {sorted(PRESETS)}")
+    return dataclasses.replace(PRESETS[name], **overrides)
+
+
+def register_preset(name: str, config: PlannerConfig) -> None:
+    """Add a preset (tests parametrised over ``PRESETS`` then cover it)."""
+    if name in PRESETS:
+        raise KeyError(f"planner preset {name!r} already registered")
+    PRESETS[name] = config

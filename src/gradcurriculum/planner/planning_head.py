@@ -1,0 +1,77 @@
+"""Planning head: route-aware decoding of the ego's final-level content into a kinematic plan.
+
+The network outputs 80 x (acceleration [m/s^2], curvature [1/m]); a differentiable unicycle
+model integrates them at dt = 0.1 s from the ego's present state, so every plan is
+kinematically feasible within the clip limits.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from gradcurriculum.planner.config import PlannerConfig
+from gradcurriculum.planner.encoders import PolylineEncoder
+from gradcurriculum.planner.layers import CrossAttentionBlock
+from gradcurriculum.scenario.contract import DT_S, POLYLINE_CHANNELS, ROUTE_LANE_POINTS
+
+MAX_ACCEL_MPS2 = 5.0  # [m/s^2] |acceleration| limit
+MAX_CURVATURE_PER_M = 0.5  # [1/m] |curvature| limit
+
+
+def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
+    """Wrap [rad] to [-pi, pi). The floor has zero derivative, so gradients (and tangents) pass as 1."""
+    return angle - 2 * math.pi * torch.floor((angle + math.pi) / (2 * math.pi))
+
+
+def unicycle_rollout(
+    controls: torch.Tensor, state: torch.Tensor, dt: float = DT_S
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Integrate controls (B, T, 2) = (acceleration [m/s^2], curvature [1/m]) from state (B, 4).
+
+    state = present x [m], y [m], yaw [rad], speed [m/s]. Semi-implicit Euler, as the release:
+    speed_t = max(0, v0 + sum_{s<=t} a_s dt), yaw_t = yaw0 + sum kappa_s v_s dt, then positions
+    from speed_t and yaw_t. Returns the plan (B, T, 3) x, y [m], yaw [rad] wrapped to [-pi, pi),
+    and the clipped controls (B, T, 2).
+    """
+    # Integrate in at least float32: a cumulative sum in bf16 / fp16 drifts by metres over 8 s.
+    dtype = torch.promote_types(controls.dtype, torch.float32)
+    controls, state = controls.to(dtype), state.to(dtype)
+    accel = controls[..., 0].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B, T)
+    curvature = controls[..., 1].clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)  # (B, T)
+    speed = (state[:, 3:4] + torch.cumsum(accel * dt, dim=-1)).clamp(min=0.0)  # (B, T) [m/s]
+    yaw = state[:, 2:3] + torch.cumsum(curvature * speed * dt, dim=-1)  # (B, T) [rad], unwrapped
+    x = state[:, 0:1] + torch.cumsum(speed * torch.cos(yaw) * dt, dim=-1)  # (B, T)
+    y = state[:, 1:2] + torch.cumsum(speed * torch.sin(yaw) * dt, dim=-1)  # (B, T)
+    plan = torch.stack([x, y, wrap_angle(yaw)], dim=-1)  # (B, T, 3)
+    return plan, torch.stack([accel, curvature], dim=-1)
+
+
+class PlanningHead(nn.Module):
+    """Route polylines -> cross-attention from the ego's mode contents -> MLP -> unicycle rollout."""
+
+    def __init__(self, cfg: PlannerConfig):
+        super().__init__()
+        self.horizon = cfg.horizon
+        self.route_encoder = PolylineEncoder(len(POLYLINE_CHANNELS), ROUTE_LANE_POINTS, cfg)
+        self.route_attention = CrossAttentionBlock(cfg.d_model, cfg.heads, cfg.ff, cfg.dropout)
+        self.controls = nn.Sequential(
+            nn.Linear(2 * cfg.d_model, cfg.plan_hidden), nn.ELU(), nn.Dropout(cfg.dropout),
+            nn.Linear(cfg.plan_hidden, cfg.horizon * 2),
+        )
+
+    def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
+                ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """ego_content (B, M, d), route (B, R, P, 3), route_valid (B, R, P), ego_state (B, 4).
+
+        Returns plan (B, T, 3) and the clipped controls (B, T, 2).
+        """
+        tokens, token_valid = self.route_encoder(route, route_valid)  # (B, R * S, d), (B, R * S)
+        # The first route token always counts, so a scenario without a route still has a key.
+        token_valid = torch.cat([torch.ones_like(token_valid[:, :1]), token_valid[:, 1:]], dim=1)
+        route_context = self.route_attention(ego_content, tokens, token_valid)  # (B, M, d)
+        pooled = torch.cat([ego_content, route_context], dim=-1).max(dim=1).values  # (B, 2d) max over modes
+        controls = self.controls(pooled).view(-1, self.horizon, 2)  # (B, T, 2)
+        return unicycle_rollout(controls, ego_state)

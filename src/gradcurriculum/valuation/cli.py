@@ -1,0 +1,196 @@
+"""``gradcurriculum score ...``: each verb parses its options and calls one library function."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+app = typer.Typer(help="Value training scenarios: TracIn, metadata, loss, hybrid, influence; merge; correlate.",
+                  no_args_is_help=True, pretty_exceptions_enable=False)
+
+DATA = typer.Option(..., "--data", help="Scenario store directory.")
+OUT = typer.Option(..., "--out", help="Score file to write (.parquet; a .csv copy with --csv).")
+CONSTANT = typer.Option("error", "--constant", help="Constant scores: 'error' (default) or 'uniform' (score_norm 0.5).")
+PROGRESS = typer.Option(True, "--progress/--no-progress", help="Progress bars.")
+CSV = typer.Option(False, "--csv", help="Also write a CSV next to the parquet file.")
+
+
+def _fail(message: str) -> None:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=2)
+
+
+def _errors():
+    from gradcurriculum.scenario.store import StoreError
+    from gradcurriculum.training.checkpoint import CheckpointError
+    from gradcurriculum.valuation.checkpoints import SchemaMismatchError
+    from gradcurriculum.valuation.scores import ScoreError
+
+    return ScoreError, StoreError, CheckpointError, SchemaMismatchError, KeyError, ValueError, FileNotFoundError
+
+
+def _write(table, out: Path, csv: bool) -> None:
+    from gradcurriculum.valuation.scores import export_csv, write_scores
+
+    write_scores(table, out)
+    if csv:
+        export_csv(table, out.with_suffix(".csv"))
+    t = table.meta.get("wall_time_s")
+    typer.echo(f"wrote {len(table)} {table.method} scores to {out}" + (f" ({t:.1f} s)" if t is not None else ""))
+
+
+def _run(fn, *args, **kwargs):
+    try:
+        return fn(*args, **kwargs)
+    except _errors() as e:
+        _fail(str(e.args[0]) if isinstance(e, KeyError) and e.args else str(e))
+
+
+@app.command("tracin")
+def tracin(
+    data: Path = DATA,
+    ckpt: list[Path] = typer.Option(..., "--ckpt", help="Checkpoint(s); several = TracInCP, weighted by stored lr."),
+    out: Path = OUT,
+    engine: str = typer.Option("jvp", help="jvp (batched forward-mode, default) | vmap | loop (reference)."),
+    params: str = typer.Option("all", help="all | head (planning head only: a cheap approximation)."),
+    val_filter: str = typer.Option(
+        None, "--val-filter", help="pandas query on the manifest, e.g. \"scenario_type == 'cut_in'\"."),
+    limit: int = typer.Option(None, help="Score only the first N training scenarios."),
+    shard: str = typer.Option(None, help="i/n: score the i-th of n blocks (merge them with `score merge`)."),
+    weighting: str = typer.Option("lr", help="Checkpoint weights: lr (stored learning rate, else 1) | uniform."),
+    batch_size: int = typer.Option(16, help="Scenarios per pass."),
+    constant: str = CONSTANT,
+    progress: bool = PROGRESS,
+    csv: bool = CSV,
+) -> None:
+    """TracIn(CP) scores +g_i . g_val (positive = proponent)."""
+    from gradcurriculum.valuation.tracin import parse_shard, score_tracin
+
+    shard_t = _run(parse_shard, shard)
+    table = _run(score_tracin, data, ckpt, engine=engine, params=params, val_filter=val_filter, limit=limit,
+                 shard=shard_t, weighting=weighting, batch_size=batch_size, constant=constant, progress=progress)
+    _write(table, out, csv)
+
+
+@app.command("merge")
+def merge(
+    shards: list[Path] = typer.Argument(..., help="Shard score files of one job."),
+    out: Path = OUT,
+    constant: str = CONSTANT,
+    csv: bool = CSV,
+) -> None:
+    """Merge the shard files of one sharded scoring job into one score file."""
+    from gradcurriculum.valuation.scores import read_scores
+    from gradcurriculum.valuation.tracin import merge_shards
+
+    tables = [_run(read_scores, p) for p in shards]
+    _write(_run(merge_shards, tables, constant), out, csv)
+
+
+@app.command("meta")
+def meta(
+    data: Path = DATA,
+    out: Path = OUT,
+    composite: str = typer.Option("paper", help="paper (mean of normalised features) | release (fixed weights)."),
+    split: str = typer.Option("train", help="Split to score."),
+    constant: str = CONSTANT,
+    progress: bool = PROGRESS,
+    csv: bool = CSV,
+) -> None:
+    """Metadata interaction difficulty: six features, a composite and tiers."""
+    from gradcurriculum.valuation.metadata import score_metadata
+
+    _write(_run(score_metadata, data, composite=composite, split=split, constant=constant, progress=progress),
+           out, csv)
+
+
+@app.command("loss")
+def loss(
+    data: Path = DATA,
+    ckpt: Path = typer.Option(..., "--ckpt", help="Checkpoint."),
+    out: Path = OUT,
+    batch_size: int = typer.Option(32, help="Scenarios per pass."),
+    constant: str = CONSTANT,
+    progress: bool = PROGRESS,
+    csv: bool = CSV,
+) -> None:
+    """Per-scenario training loss under a checkpoint (higher = harder)."""
+    from gradcurriculum.valuation.loss import score_loss
+
+    _write(_run(score_loss, data, ckpt, batch_size=batch_size, constant=constant, progress=progress), out, csv)
+
+
+@app.command("hybrid")
+def hybrid(
+    files: list[Path] = typer.Argument(..., help="Two or more score files."),
+    out: Path = OUT,
+    invert: list[int] = typer.Option(None, help="Position (0-based) of an input to rank reversed; repeatable."),
+    constant: str = CONSTANT,
+    csv: bool = CSV,
+) -> None:
+    """Mean of the inputs' percentile ranks."""
+    from gradcurriculum.valuation.hybrid import hybrid as make_hybrid
+    from gradcurriculum.valuation.scores import read_scores
+
+    tables = [_run(read_scores, p) for p in files]
+    flags = [i in (invert or []) for i in range(len(tables))]
+    _write(_run(make_hybrid, tables, names=[p.stem for p in files], invert=flags, constant=constant), out, csv)
+
+
+@app.command("influence")
+def influence(
+    data: Path = DATA,
+    ckpt: Path = typer.Option(..., "--ckpt", help="Checkpoint."),
+    out: Path = OUT,
+    depth: int = typer.Option(1000, help="LiSSA recursion steps per repetition."),
+    damping: float = typer.Option(0.1, help="LiSSA damping."),
+    scale: float = typer.Option(50_000.0, help="LiSSA scale (> largest Hessian eigenvalue)."),
+    repetitions: int = typer.Option(3, help="Independent LiSSA repetitions (the diagnostic compares them)."),
+    lissa_batch: int = typer.Option(8, help="Training scenarios per recursion step."),
+    seed: int = typer.Option(0, help="Seed of the recursion's mini-batch draws."),
+    hvp: str = typer.Option("fwd-rev", help="fwd-rev (jvp of grad) | rev-rev (grad of grad)."),
+    engine: str = typer.Option("jvp", help="jvp | vmap | loop for g_i . H^-1 g_val."),
+    params: str = typer.Option("all", help="all | head."),
+    val_filter: str = typer.Option(None, "--val-filter", help="pandas query on the manifest."),
+    limit: int = typer.Option(None, help="Score only the first N training scenarios."),
+    batch_size: int = typer.Option(16, help="Scenarios per scoring pass."),
+    constant: str = CONSTANT,
+    progress: bool = PROGRESS,
+    csv: bool = CSV,
+) -> None:
+    """Influence functions g_i . H^-1 g_val by LiSSA, with the repetition-agreement diagnostic."""
+    from gradcurriculum.valuation.influence import LissaConfig, score_influence
+
+    cfg = _run(LissaConfig, depth=depth, damping=damping, scale=scale, repetitions=repetitions,
+               batch_size=lissa_batch, seed=seed, hvp=hvp)
+    table = _run(score_influence, data, ckpt, cfg, engine=engine, params=params, val_filter=val_filter,
+                 limit=limit, batch_size=batch_size, constant=constant, progress=progress)
+    d = table.meta["lissa_diagnostic"]
+    cos = ", ".join(f"({k}) {v:+.3f}" for k, v in d["pairwise_cosine"].items()) or "n/a (one repetition)"
+    typer.echo(f"LiSSA pairwise cosines: {cos}; mean holds {100 * d['energy_share']:.1f}% of the energy")
+    if d["agree"] is False:
+        typer.secho("warning: LiSSA repetitions disagree; these influence scores are not reproducible",
+                    fg=typer.colors.YELLOW, err=True)
+    _write(table, out, csv)
+
+
+@app.command("correlate")
+def correlate(
+    files: list[Path] = typer.Argument(..., help="Two or more score files (TracIn, metadata, loss, hybrid, ...)."),
+    out: Path = typer.Option(..., "--out", help="Directory for correlations.{csv,md} and figures."),
+) -> None:
+    """Spearman correlations with p-values, heatmap, TracIn-vs-metadata scatter by tier."""
+    from gradcurriculum.valuation.analysis import correlate as run_correlate
+    from gradcurriculum.valuation.scores import read_scores
+
+    if len(files) < 2:
+        _fail("correlate needs at least two score files")
+    names = [p.stem for p in files]
+    if len(set(names)) != len(names):
+        names = [f"{p.parent.name}/{p.stem}" for p in files]
+    tables = {n: _run(read_scores, p) for n, p in zip(names, files, strict=True)}
+    res = _run(run_correlate, tables, out)
+    typer.echo(res["pairs"].to_string(index=False))
+    typer.echo(json.dumps(res["files"], indent=2))

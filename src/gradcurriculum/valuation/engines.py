@@ -1,0 +1,204 @@
+"""Gradient dot products ``g_i . v`` for every example of a batch, three ways.
+
+An ``Objective`` is a model seen as a function of (a subset of) its parameters: ``losses(params,
+batch) -> (B,)`` per-example losses, ``params`` the detached tensors to differentiate. A batch
+is a dict of tensors whose leading axis is the example (``dict(scenario_batch.items())``), so
+the same engines score the planner and any small ``nn.Module`` (the captum cross-check).
+
+Engines (``ENGINES``), all returning the same numbers (float64 (B,)):
+
+- ``jvp``  one forward-mode pass per batch: ``torch.func.jvp`` of the loss vector with ``v`` as
+  the parameter tangent gives ``d/de l_i(theta + e v) = g_i . v`` for every i at once, at about
+  the cost of one forward+backward, without any per-example gradient (DESIGN.md).
+- ``vmap`` per-example gradients with ``vmap(grad)`` (B x parameters floats): for small models.
+  vmap cannot batch the fused LSTM kernel, so the model's ``nn.LSTM``s run as explicit cell
+  math while it scores (``explicit_lstms``).
+- ``loop`` one reverse pass per example: the reference the others are tested against.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.func import functional_call, grad, jvp, vmap
+
+Batch = dict[str, torch.Tensor]  # leading axis = example
+Params = dict[str, torch.Tensor]
+LossFn = Callable[[Params, Batch], torch.Tensor]  # -> (B,) per-example losses
+
+
+@dataclass
+class Objective:
+    params: Params  # detached leaves of the scored parameter subset
+    losses: LossFn
+    module: torch.nn.Module | None = None  # the model behind ``losses`` (the vmap engine adapts its LSTMs)
+
+    @property
+    def num_parameters(self) -> int:
+        return sum(p.numel() for p in self.params.values())
+
+
+def module_objective(model: torch.nn.Module, per_example_loss: Callable, names: Iterable[str] | None = None,
+                     forward: Callable | None = None) -> Objective:
+    """An ``Objective`` over ``model``'s parameters ``names`` (all if None); the others stay fixed.
+
+    ``per_example_loss(output, batch) -> (B,)``; ``forward(batch)`` gives the module's
+    positional arguments (default: ``(batch,)``).
+    """
+    named = dict(model.named_parameters())
+    names = list(named) if names is None else list(names)
+    unknown = [n for n in names if n not in named]
+    if unknown:
+        raise KeyError(f"parameters {unknown[:5]} are not in the model")
+    if not names:
+        raise ValueError("the parameter subset is empty")
+    params = {n: named[n].detach() for n in names}
+    frozen = {n: p.detach() for n, p in named.items() if n not in params}
+    frozen.update({n: b for n, b in model.named_buffers()})
+    forward = forward or (lambda b: (b,))
+
+    def losses(p: Params, batch: Batch) -> torch.Tensor:
+        out = functional_call(model, {**frozen, **p}, forward(batch))
+        return per_example_loss(out, batch)
+
+    return Objective(params, losses, model)
+
+
+def dot(a: Params, b: Params) -> torch.Tensor:
+    """Sum over parameters of <a, b>, in float64."""
+    return sum((x.double() * b[k].double()).sum() for k, x in a.items())
+
+
+def batch_size(batch: Batch) -> int:
+    return next(iter(batch.values())).shape[0]
+
+
+def mean_gradient(obj: Objective, batches: Iterable[Batch]) -> tuple[Params, int]:
+    """The mean over all examples of the per-example loss gradient, one reverse pass per batch.
+
+    Returns (gradient, number of examples); no per-example gradient is ever formed.
+    """
+    total: Params | None = None
+    n = 0
+    for b in batches:
+        g = grad(lambda p, b=b: obj.losses(p, b).sum())(obj.params)
+        total = g if total is None else {k: total[k] + g[k] for k in total}
+        n += batch_size(b)
+    if total is None or n == 0:
+        raise ValueError("no examples to average the gradient over")
+    return {k: v / n for k, v in total.items()}, n
+
+
+def jvp_dots(obj: Objective, tangent: Params, batch: Batch) -> torch.Tensor:
+    """(B,) g_i . tangent by one forward-mode pass."""
+    _, d = jvp(lambda p: obj.losses(p, batch), (obj.params,), (tangent,))
+    return d.double()
+
+
+def vmap_dots(obj: Objective, tangent: Params, batch: Batch, chunk_size: int | None = None) -> torch.Tensor:
+    """(B,) g_i . tangent from per-example gradients (vmap over grad)."""
+
+    def one(p: Params, example: Batch) -> torch.Tensor:
+        return obj.losses(p, {k: v.unsqueeze(0) for k, v in example.items()}).squeeze(0)
+
+    with explicit_lstms(obj.module):
+        grads = vmap(grad(one), in_dims=(None, 0), chunk_size=chunk_size)(obj.params, batch)  # each (B, *shape)
+    return sum((g.flatten(1).double() * tangent[k].flatten().double()).sum(1) for k, g in grads.items())
+
+
+def _explicit_lstm_forward(lstm: nn.LSTM):
+    """``lstm.forward`` as explicit cell math (same parameters, gate order i, f, g, o).
+
+    ``torch.func.vmap`` has no batching rule for the fused ``_VF.lstm``; this loop over time
+    steps is made of ordinary ops that vmap (and every other transform) handles.
+    """
+
+    def forward(x: torch.Tensor, hx=None):
+        if hx is not None:
+            raise NotImplementedError("explicit LSTM: initial states are not supported")
+        if not lstm.batch_first:
+            x = x.transpose(0, 1)
+        B, T, _ = x.shape
+        for layer in range(lstm.num_layers):
+            w_ih, w_hh = getattr(lstm, f"weight_ih_l{layer}"), getattr(lstm, f"weight_hh_l{layer}")
+            b = (getattr(lstm, f"bias_ih_l{layer}") + getattr(lstm, f"bias_hh_l{layer}")) if lstm.bias else None
+            xw = torch.nn.functional.linear(x, w_ih, b)  # (B, T, 4H) input part of every step at once
+            h = x.new_zeros(B, lstm.hidden_size)
+            c = x.new_zeros(B, lstm.hidden_size)
+            hs, hn, cn = [], [], []
+            for t in range(T):
+                i, f, g, o = (xw[:, t] + h @ w_hh.T).chunk(4, dim=-1)  # 4 x (B, H)
+                c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+                h = torch.sigmoid(o) * torch.tanh(c)
+                hs.append(h)
+            x = torch.stack(hs, dim=1)  # (B, T, H)
+            hn.append(h)
+            cn.append(c)
+        out = x if lstm.batch_first else x.transpose(0, 1)
+        return out, (torch.stack(hn), torch.stack(cn))
+
+    return forward
+
+
+@contextlib.contextmanager
+def explicit_lstms(module: nn.Module | None):
+    """Within the block, every plain ``nn.LSTM`` inside ``module`` runs as explicit math (for vmap)."""
+    swapped = []
+    if module is not None:
+        for m in module.modules():
+            if isinstance(m, nn.LSTM):
+                if m.bidirectional or m.proj_size or m.dropout:
+                    raise NotImplementedError(f"vmap engine: unsupported LSTM configuration {m}")
+                m.forward = _explicit_lstm_forward(m)
+                swapped.append(m)
+    try:
+        yield
+    finally:
+        for m in swapped:
+            del m.forward
+
+
+def loop_dots(obj: Objective, tangent: Params, batch: Batch) -> torch.Tensor:
+    """(B,) g_i . tangent by one reverse pass per example (the reference engine).
+
+    Plain ``torch.autograd.grad`` on leaf copies: the cheapest per-example backward there is,
+    so speed-ups of the other engines are measured against a fair baseline.
+    """
+    leaves = {k: v.detach().clone().requires_grad_() for k, v in obj.params.items()}
+    out = []
+    for i in range(batch_size(batch)):
+        example = {k: v[i : i + 1] for k, v in batch.items()}
+        g = torch.autograd.grad(obj.losses(leaves, example).sum(), list(leaves.values()))
+        out.append(dot(dict(zip(leaves, g, strict=True)), tangent))
+    return torch.stack(out)
+
+
+ENGINES: dict[str, Callable[[Objective, Params, Batch], torch.Tensor]] = {
+    "jvp": jvp_dots,
+    "vmap": vmap_dots,
+    "loop": loop_dots,
+}
+
+
+def register_engine(name: str, fn: Callable[[Objective, Params, Batch], torch.Tensor]) -> None:
+    if name in ENGINES:
+        raise KeyError(f"engine {name!r} already registered")
+    ENGINES[name] = fn
+
+
+def get_engine(name: str):
+    if name not in ENGINES:
+        raise KeyError(f"unknown engine {name!r}; known: {sorted(ENGINES)}")
+    return ENGINES[name]
+
+
+def all_dots(obj: Objective, tangent: Params, batches: Iterator[Batch], engine: str = "jvp") -> np.ndarray:
+    """g_i . tangent for every example of every batch, concatenated, float64."""
+    fn = get_engine(engine)
+    parts = [fn(obj, tangent, b).detach().cpu().numpy() for b in batches]
+    return np.concatenate(parts) if parts else np.zeros(0)

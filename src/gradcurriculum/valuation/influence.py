@@ -1,0 +1,168 @@
+"""Influence functions with LiSSA (method.md 2.2, "rejected by the paper"), with its reproducibility diagnostic.
+
+    influence(z_i) = g_i . H^-1 g_val          (positive = proponent, as TracIn)
+
+``H`` is the Hessian of the mean training loss. LiSSA (Agarwal et al. 2017, as in Koh & Liang)
+estimates ``H^-1 v`` by the recursion, with a fresh random training mini-batch per step,
+
+    h_0 = v,   h_j = v + (1 - damping) h_{j-1} - (H_batch h_{j-1}) / scale,   estimate = h_J / scale
+
+whose fixed point is ``(H + damping * scale * I)^-1 v`` (so ``damping`` regularises and
+``scale`` must exceed the largest Hessian eigenvalue for convergence). Hessian-vector products
+are exact, by forward-over-reverse ``jvp(grad)`` (default) or reverse-over-reverse ``grad(grad)``.
+Paper settings: depth 1000, damping 0.1, scale 50,000, 3 repetitions.
+
+The diagnostic: cosine similarity of every pair of repetitions and the share of energy
+held by their mean, ``|mean_r h_r|^2 / mean_r |h_r|^2`` (1 when they agree, about 1/R when
+orthogonal). The paper saw cosines of -0.15, -0.28 and -0.05 and a 23% share on its model.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.func import grad, jvp
+from tqdm.auto import tqdm
+
+from gradcurriculum.scenario.store import ScenarioStore
+from gradcurriculum.valuation.engines import Batch, Objective, Params, all_dots, dot, mean_gradient
+from gradcurriculum.valuation.scores import ScoreError, ScoreTable, make_table
+
+DIRECTION = "higher = proponent (+g_i . H^-1 g_val > 0: upweighting the scenario lowers the validation loss)"
+MIN_COSINE = 0.5  # repetitions whose pairwise cosine falls below this "disagree"
+
+
+class LissaDivergedError(ArithmeticError):
+    pass
+
+
+@dataclass
+class LissaConfig:
+    depth: int = 1000  # recursion steps per repetition
+    damping: float = 0.1
+    scale: float = 50_000.0  # must exceed the largest Hessian eigenvalue
+    repetitions: int = 3
+    batch_size: int = 8  # training scenarios per recursion step
+    seed: int = 0
+    hvp: str = "fwd-rev"  # fwd-rev (jvp of grad) | rev-rev (grad of grad)
+
+    def __post_init__(self):
+        if self.depth < 1 or self.repetitions < 1 or self.batch_size < 1:
+            raise ValueError("depth, repetitions and batch_size must be >= 1")
+        if not self.scale > 0 or self.damping < 0:
+            raise ValueError("scale must be > 0 and damping >= 0")
+        if self.hvp not in HVPS:
+            raise ValueError(f"unknown hvp mode {self.hvp!r}; known: {sorted(HVPS)}")
+
+
+@dataclass
+class LissaResult:
+    ihvp: Params  # mean over repetitions
+    estimates: list[Params]
+    diagnostic: dict = field(default_factory=dict)
+
+
+def hvp_fwd_rev(obj: Objective, batch: Batch, v: Params) -> Params:
+    g = grad(lambda p: obj.losses(p, batch).mean())
+    return jvp(g, (obj.params,), (v,))[1]
+
+
+def hvp_rev_rev(obj: Objective, batch: Batch, v: Params) -> Params:
+    g = grad(lambda p: obj.losses(p, batch).mean())
+    return grad(lambda p: dot(g(p), v))(obj.params)
+
+
+HVPS: dict[str, Callable[[Objective, Batch, Params], Params]] = {"fwd-rev": hvp_fwd_rev, "rev-rev": hvp_rev_rev}
+
+
+def _flat(p: Params) -> np.ndarray:
+    return torch.cat([t.detach().double().flatten() for t in p.values()]).cpu().numpy()
+
+
+def lissa_diagnostic(estimates: list[Params] | list[np.ndarray], min_cosine: float = MIN_COSINE) -> dict:
+    """Pairwise cosines of the repetitions, the energy share of their mean, and whether they agree."""
+    vecs = [e if isinstance(e, np.ndarray) else _flat(e) for e in estimates]
+    norms = [float(np.linalg.norm(v)) for v in vecs]
+    cos = {f"{i},{j}": float(vecs[i] @ vecs[j] / max(norms[i] * norms[j], 1e-300))
+           for i, j in itertools.combinations(range(len(vecs)), 2)}
+    mean = np.mean(vecs, axis=0)
+    share = float(mean @ mean / max(np.mean([n * n for n in norms]), 1e-300))
+    agree = None if not cos else bool(min(cos.values()) >= min_cosine)
+    return {"pairwise_cosine": cos, "min_cosine": min(cos.values()) if cos else None, "energy_share": share,
+            "norms": norms, "agree": agree, "min_cosine_threshold": min_cosine}
+
+
+def lissa(obj: Objective, v: Params, sample_batch: Callable[[np.random.Generator], Batch], cfg: LissaConfig,
+          progress: bool = True) -> LissaResult:
+    """LiSSA estimate of (H + damping * scale * I)^-1 v, ``cfg.repetitions`` independent times."""
+    hvp = HVPS[cfg.hvp]
+    estimates = []
+    bar = tqdm(total=cfg.depth * cfg.repetitions, desc="lissa", disable=not progress, leave=False)
+    for r in range(cfg.repetitions):
+        rng = np.random.default_rng([cfg.seed, r])
+        h = dict(v)
+        for j in range(cfg.depth):
+            hv = hvp(obj, sample_batch(rng), h)
+            h = {k: v[k] + (1 - cfg.damping) * h[k] - hv[k] / cfg.scale for k in h}
+            bar.update()
+            if j % 50 == 0 or j == cfg.depth - 1:
+                if not all(torch.isfinite(t).all() for t in h.values()):
+                    raise LissaDivergedError(
+                        f"LiSSA diverged at step {j} of repetition {r}: increase scale ({cfg.scale}) above the "
+                        "largest Hessian eigenvalue, or increase damping")
+        estimates.append({k: t / cfg.scale for k, t in h.items()})
+    bar.close()
+    mean = {k: sum(e[k] for e in estimates) / len(estimates) for k in v}
+    diag = lissa_diagnostic(estimates)
+    if diag["agree"] is False:
+        warnings.warn(
+            f"LiSSA repetitions disagree: pairwise cosines {diag['pairwise_cosine']}, the mean holds "
+            f"{100 * diag['energy_share']:.0f}% of the energy; influence scores are not reproducible", stacklevel=2)
+    return LissaResult(mean, estimates, diag)
+
+
+def score_influence(store: ScenarioStore | str | Path, checkpoint, cfg: LissaConfig | None = None,
+                    engine: str = "jvp", params: str = "all", val_filter: str | None = None,
+                    limit: int | None = None, batch_size: int = 16, split: str = "train", constant: str = "error",
+                    progress: bool = True) -> ScoreTable:
+    """Influence score table of the training scenarios under one checkpoint."""
+    from gradcurriculum.planner.model import forward_ad_safe
+    from gradcurriculum.valuation.checkpoints import LoadedCheckpoint, load_checkpoint
+    from gradcurriculum.valuation.tracin import batches, planner_objective, validation_rows
+
+    t0 = time.perf_counter()
+    cfg = cfg or LissaConfig()
+    store = store if isinstance(store, ScenarioStore) else ScenarioStore(store)
+    ck = checkpoint if isinstance(checkpoint, LoadedCheckpoint) else load_checkpoint(checkpoint, store)
+    all_train = store.rows(split)
+    rows = all_train if limit is None else all_train[:limit]
+    if len(rows) == 0:
+        raise ScoreError(f"no {split!r} scenarios to score in {store.root}")
+    val_rows = validation_rows(store, val_filter)
+    model = ck.model.eval()
+    with forward_ad_safe():
+        obj = planner_objective(model, params)
+        g_val, _ = mean_gradient(obj, batches(store, val_rows, batch_size, "g_val", progress))
+
+        def sample(rng: np.random.Generator) -> Batch:
+            picked = np.sort(rng.choice(all_train, size=min(cfg.batch_size, len(all_train)), replace=False))
+            return dict(store.batch(picked).items())
+
+        res = lissa(obj, g_val, sample, cfg, progress)
+        scores = all_dots(obj, res.ihvp, batches(store, rows, batch_size, f"influence[{engine}]", progress), engine)
+    meta = {
+        "method": "influence-lissa" if params == "all" else f"influence-lissa-{params}",
+        "direction": DIRECTION, "engine": engine, "params": params, "lissa": asdict(cfg),
+        "lissa_diagnostic": res.diagnostic, "checkpoints": [ck.provenance(1.0)],
+        "dataset": str(store.root), "dataset_hash": store.content_hash, "split": split,
+        "val_filter": val_filter, "num_val": int(len(val_rows)), "limit": limit,
+        "wall_time_s": round(time.perf_counter() - t0, 3),
+    }
+    return make_table(store.scenario_ids[rows], scores, meta, None, constant)

@@ -1,0 +1,246 @@
+"""TracIn / TracInCP scores of training scenarios (method.md 2.2, DESIGN.md "TracIn without a backward pass").
+
+    score(z_i) = sum over checkpoints t of  w_t * grad l(z_i; theta_t) . g_val(theta_t)
+    g_val(theta) = mean over the validation scenarios v of grad l(v; theta)
+
+``l`` is the planner's full training loss of one scenario (``per_scenario_loss(...).total``),
+computed in eval mode (dropout off) under ``forward_ad_safe()``, so scores are deterministic.
+``w_t`` is the learning rate stored in checkpoint t (``weighting="lr"``, the default; 1 when
+a checkpoint records none) or 1 (``weighting="uniform"``). Positive = proponent: a gradient
+step on z_i lowers the validation loss. ``g_val`` is one reverse pass per validation batch;
+the per-scenario dot products come from one of the engines of ``engines.py`` (``jvp`` default).
+
+``params="head"`` differentiates the planning head's parameters only (``planning_head.*``):
+a cheap approximation (only the planning loss reaches them), labelled ``tracin-head``.
+Sharding: ``shard=(i, n)`` scores the i-th of n contiguous blocks of the training rows;
+``merge_shards`` joins the n shard tables back into one.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from gradcurriculum.scenario.batch import ScenarioBatch
+from gradcurriculum.scenario.store import ScenarioStore
+from gradcurriculum.valuation.checkpoints import LoadedCheckpoint, load_checkpoint
+from gradcurriculum.valuation.engines import Batch, Objective, all_dots, get_engine, mean_gradient, module_objective
+from gradcurriculum.valuation.scores import ScoreError, ScoreTable, make_table, min_max
+
+# Parameter subsets a user may pick -> planner.model.SCOPES names.
+PARAM_SUBSETS = {"all": "all", "head": "planning_head"}
+DIRECTION = "higher = proponent (+g_i . g_val > 0: a gradient step on the scenario lowers the validation loss)"
+WEIGHTINGS = ("lr", "uniform")
+
+
+def planner_objective(model: torch.nn.Module, params: str = "all") -> Objective:
+    """The planner's per-scenario training loss as a function of one parameter subset."""
+    from gradcurriculum.planner.losses import per_scenario_loss
+    from gradcurriculum.planner.model import scope_parameters
+
+    if params not in PARAM_SUBSETS:
+        raise KeyError(f"unknown parameter subset {params!r}; known: {sorted(PARAM_SUBSETS)}")
+    names = list(scope_parameters(model, PARAM_SUBSETS[params]))
+    return module_objective(
+        model, lambda out, b: per_scenario_loss(out, ScenarioBatch(**b)).total, names,
+        forward=lambda b: (ScenarioBatch(**b),),
+    )
+
+
+def batches(store: ScenarioStore, rows: np.ndarray, batch_size: int, desc: str | None = None,
+            progress: bool = True) -> Iterator[Batch]:
+    """Store rows as tensor dicts of at most ``batch_size`` scenarios, with a progress bar."""
+    it = range(0, len(rows), batch_size)
+    bar = tqdm(total=len(rows), desc=desc, unit="scn", disable=not progress or desc is None, leave=False)
+    for i in it:
+        b = store.batch(rows[i : i + batch_size])
+        yield dict(b.items())
+        bar.update(len(b))
+    bar.close()
+
+
+def validation_rows(store: ScenarioStore, val_filter: str | None = None, split: str = "val") -> np.ndarray:
+    """Rows of the validation split, optionally filtered by a pandas query on the manifest.
+
+    ``val_filter="scenario_type == 'cut_in'"`` gives targeted valuation (which training
+    scenarios help the cut-in validation scenarios). An empty selection is an error.
+    """
+    rows = store.rows(split)
+    if len(rows) == 0:
+        raise ScoreError(f"store {store.root} has no {split!r} scenarios to compute g_val over")
+    if val_filter:
+        manifest = store.manifest.iloc[rows].reset_index(drop=True)
+        try:
+            keep = manifest.eval(val_filter)
+        except Exception as e:  # pandas raises many types for a bad expression
+            raise ScoreError(f"validation filter {val_filter!r} is not a valid pandas query on the manifest "
+                             f"(columns {list(manifest.columns)}): {type(e).__name__}: {e}") from None
+        keep = np.asarray(keep)
+        if keep.dtype != np.bool_ or keep.shape != (len(rows),):
+            raise ScoreError(f"validation filter {val_filter!r} must give one True/False per scenario")
+        rows = rows[keep]
+        if len(rows) == 0:
+            raise ScoreError(f"validation filter {val_filter!r} selects none of the {len(keep)} {split!r} scenarios")
+    return rows
+
+
+def shard_rows(rows: np.ndarray, shard: tuple[int, int] | None) -> np.ndarray:
+    """The i-th of n contiguous, near-equal blocks of ``rows`` (all rows if ``shard`` is None)."""
+    if shard is None:
+        return rows
+    i, n = shard
+    if not (n >= 1 and 0 <= i < n):
+        raise ValueError(f"shard {i}/{n}: need 0 <= i < n")
+    return np.array_split(rows, n)[i]
+
+
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """``"2/8"`` -> (2, 8)."""
+    if not text:
+        return None
+    try:
+        i, n = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise ValueError(f"shard {text!r}: expected i/n, e.g. 0/4") from None
+    shard_rows(np.zeros(0), (i, n))
+    return i, n
+
+
+def tracin_at_checkpoint(model: torch.nn.Module, store: ScenarioStore, train_rows: np.ndarray,
+                         val_rows: np.ndarray, engine: str = "jvp", params: str = "all", batch_size: int = 16,
+                         progress: bool = True) -> tuple[np.ndarray, float]:
+    """Raw +g_i . g_val for ``train_rows`` under one model; returns (scores, |g_val|)."""
+    from gradcurriculum.planner.model import forward_ad_safe
+
+    get_engine(engine)
+    was_training = model.training
+    model.eval()
+    try:
+        with forward_ad_safe():
+            obj = planner_objective(model, params)
+            g_val, _ = mean_gradient(obj, batches(store, val_rows, batch_size, "g_val", progress))
+            g_norm = float(sum(v.double().square().sum() for v in g_val.values()) ** 0.5)
+            scores = all_dots(obj, g_val, batches(store, train_rows, batch_size, f"tracin[{engine}]", progress), engine)
+    finally:
+        model.train(was_training)
+    return scores, g_norm
+
+
+def score_tracin(
+    store: ScenarioStore | str | Path,
+    checkpoints: Sequence[str | Path | LoadedCheckpoint],
+    engine: str = "jvp",
+    params: str = "all",
+    val_filter: str | None = None,
+    limit: int | None = None,
+    shard: tuple[int, int] | None = None,
+    weighting: str = "lr",
+    batch_size: int = 16,
+    split: str = "train",
+    constant: str = "error",
+    progress: bool = True,
+) -> ScoreTable:
+    """TracIn(CP) score table of the training scenarios of ``store`` (see the module docstring)."""
+    t0 = time.perf_counter()
+    store = store if isinstance(store, ScenarioStore) else ScenarioStore(store)
+    if not checkpoints:
+        raise ValueError("TracIn needs at least one checkpoint")
+    if weighting not in WEIGHTINGS:
+        raise ValueError(f"unknown checkpoint weighting {weighting!r}; known: {WEIGHTINGS}")
+    if params not in PARAM_SUBSETS:
+        raise KeyError(f"unknown parameter subset {params!r}; known: {sorted(PARAM_SUBSETS)}")
+    get_engine(engine)
+    rows = store.rows(split)
+    if limit is not None:
+        rows = rows[:limit]
+    rows = shard_rows(rows, shard)
+    if len(rows) == 0:
+        raise ScoreError(f"no {split!r} scenarios to score in {store.root}" + (f" (shard {shard})" if shard else ""))
+    val_rows = validation_rows(store, val_filter)
+
+    total = np.zeros(len(rows))
+    extra, ckpt_meta = {}, []
+    for k, ck in enumerate(checkpoints):
+        ck = ck if isinstance(ck, LoadedCheckpoint) else load_checkpoint(ck, store)
+        weight = (ck.lr if ck.lr is not None else 1.0) if weighting == "lr" else 1.0
+        s, g_norm = tracin_at_checkpoint(ck.model, store, rows, val_rows, engine, params, batch_size, progress)
+        total += weight * s
+        if len(checkpoints) > 1:
+            extra[f"tracin_ckpt{k}"] = s
+        ckpt_meta.append({**ck.provenance(weight), "g_val_norm": g_norm})
+
+    meta = {
+        "method": "tracin" if params == "all" else f"tracin-{params}",
+        "direction": DIRECTION,
+        "engine": engine,
+        "params": params,
+        "params_note": None if params == "all" else
+        "APPROXIMATION: gradients of the planning-head parameters only (only the planning loss reaches them)",
+        "checkpoints": ckpt_meta,
+        "checkpoint_weighting": weighting,
+        "dataset": str(store.root),
+        "dataset_hash": store.content_hash,
+        "split": split,
+        "val_filter": val_filter,
+        "num_val": int(len(val_rows)),
+        "limit": limit,
+        "shard": None if shard is None else f"{shard[0]}/{shard[1]}",
+        "batch_size": batch_size,
+        "wall_time_s": round(time.perf_counter() - t0, 3),
+    }
+    if shard is not None:  # a shard's score_norm is only shard-local; merge_shards recomputes it
+        constant = "uniform"
+        meta["shard_rows"] = int(len(rows))
+    return make_table(store.scenario_ids[rows], total, meta, extra, constant)
+
+
+_SHARD_CONSISTENT = ("method", "engine", "params", "checkpoint_weighting", "dataset_hash", "split", "val_filter",
+                     "limit")
+
+
+def merge_shards(tables: Sequence[ScoreTable], constant: str = "error") -> ScoreTable:
+    """Join the n shard tables of one scoring job (any order) into one table; checks completeness."""
+    if not tables:
+        raise ScoreError("no shard tables to merge")
+    parsed = []
+    for t in tables:
+        shard = t.meta.get("shard")
+        if not shard:
+            raise ScoreError(f"a {t.method} table without shard metadata cannot be merged")
+        i, n = parse_shard(shard)
+        parsed.append((i, n, t))
+    ns = {n for _, n, _ in parsed}
+    if len(ns) != 1:
+        raise ScoreError(f"shards of different splits: n in {sorted(ns)}")
+    n = ns.pop()
+    have = sorted(i for i, _, _ in parsed)
+    if have != list(range(n)):
+        missing = sorted(set(range(n)) - set(have))
+        dup = sorted({i for i in have if have.count(i) > 1})
+        raise ScoreError(f"cannot merge {len(tables)} shard(s) of {n}: missing {missing}, duplicated {dup}")
+    ref = parsed[0][2].meta
+    for key in _SHARD_CONSISTENT:
+        values = {str(t.meta.get(key)) for _, _, t in parsed}
+        if len(values) > 1:
+            raise ScoreError(f"shards disagree on {key!r}: {sorted(values)}")
+    shas = {str([c.get("sha256") for c in t.meta.get("checkpoints", [])]) for _, _, t in parsed}
+    if len(shas) > 1:
+        raise ScoreError("shards were scored with different checkpoints")
+    parsed.sort(key=lambda x: x[0])
+    import pandas as pd
+
+    frame = pd.concat([t.frame for _, _, t in parsed], ignore_index=True)
+    ids = frame["scenario_id"].astype(str)
+    if ids.duplicated().any():
+        raise ScoreError(f"shards overlap: {ids[ids.duplicated()].head(5).tolist()} appear twice")
+    frame["score_norm"] = min_max(frame["score"].to_numpy(), constant)
+    meta = {k: v for k, v in ref.items() if k not in ("shard", "shard_rows", "wall_time_s")}
+    meta["merged_shards"] = n
+    meta["normalisation"] = "min-max" if np.ptp(frame["score"].to_numpy()) > 0 else "uniform fallback (constant scores)"
+    meta["wall_time_s"] = round(sum(float(t.meta.get("wall_time_s", 0)) for _, _, t in parsed), 3)
+    return ScoreTable(frame, meta)

@@ -1,0 +1,41 @@
+"""The tiny planner can fit 16 scenarios: the loss, the masks and the rollout train together."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from gradcurriculum.planner import batch_loss, build_model, per_scenario_metrics
+from gradcurriculum.planner.testing import random_batch
+
+
+def fit(steps: int) -> tuple[float, float]:
+    """planADE [m] over the 16 training scenarios before and after ``steps`` Adam steps."""
+    torch.manual_seed(0)
+    batch = random_batch(16, seed=21)
+    model = build_model("tiny", dropout=0.0)
+    optimizer = torch.optim.Adam(model.parameters(), lr=3e-3)
+
+    def plan_ade() -> float:
+        with torch.no_grad():
+            return per_scenario_metrics(model(batch), batch)["plan_ade"].mean().item()
+
+    before = plan_ade()
+    for _ in range(steps):
+        loss = batch_loss(model(batch), batch)
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        optimizer.step()
+    return before, plan_ade()
+
+
+def test_tiny_model_overfits_16_scenarios():
+    before, after = fit(60)
+    assert after < 0.5 * before, (before, after)
+
+
+@pytest.mark.slow
+def test_tiny_model_overfits_16_scenarios_longer():
+    before, after = fit(400)
+    assert after < 0.2 * before, (before, after)
