@@ -20,9 +20,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from scenes import make_items  # noqa: E402
-
 from gradcurriculum.scenario.store import ScenarioDataset, ScenarioStore, StoreWriter  # noqa: E402
+from scenes import make_items  # noqa: E402
 
 
 def main() -> None:

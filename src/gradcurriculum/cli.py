@@ -341,7 +341,7 @@ def experiment_run(
     data: Path = typer.Option(..., "--data", help="Scenario store with train and val splits."),
     out: Path = typer.Option(..., "--out", help="Grid directory (runs/<grid>)."),
     preset: str = typer.Option("demo", help="Grid preset: tiny (tests), demo (2-core CPU), cpu (hours), paper (GPUs)."),
-    methods: str = typer.Option(None, help="Comma-separated methods (default: the paper's set plus both TracIn signs)."),
+    methods: str = typer.Option(None, help="Comma-separated methods (default: the paper's set, both TracIn signs)."),
     seeds: str = typer.Option(None, help="Comma-separated seeds (default 3407,42,2024)."),
     backend: str = typer.Option("local", help="local (process pool) or ray."),
     address: str = typer.Option(None, help="Ray cluster address (default: start a local Ray instance)."),
@@ -392,6 +392,65 @@ def experiment_status(out: Path = typer.Argument(..., help="Grid directory.")) -
         _fail(str(e))
     typer.echo(status.to_string(index=False))
     typer.echo("\n" + ", ".join(f"{n} {s}" for s, n in status["state"].value_counts().items()))
+@app.command("stats")
+def stats(
+    file: Path = typer.Argument(..., help="Tidy results table (.parquet or .csv): method, seed, metric, value."),
+    metric: str = typer.Option("plan_ade", "--metric", help="Metric to compare."),
+    vs: str = typer.Option(None, "--vs", help="Compare every method against this one (default: all pairs)."),
+    unpaired: bool = typer.Option(False, help="Welch's unpaired test, for runs whose seeds do not pair."),
+    json_out: Path = typer.Option(None, "--json", help="Also write the statistics as JSON to this file."),
+) -> None:
+    """Per-method summaries and pairwise tests (paired t with CI, d_z, exact permutation, Wilcoxon, Holm)."""
+    import pandas as pd
+
+    from gradcurriculum.experiments.stats import stats_json
+    from gradcurriculum.experiments.tables import comparisons_table, metrics_table
+    from gradcurriculum.io import write_json_atomic
+
+    try:
+        df = pd.read_parquet(file) if file.suffix == ".parquet" else pd.read_csv(file)
+        out = stats_json(df, metric, vs, paired=not unpaired)
+    except (OSError, ValueError) as e:
+        _fail(f"{file}: {e}")
+    typer.echo(metrics_table(df[df["metric"] == metric], [metric]).to_markdown())
+    if out["comparisons"] and not unpaired:
+        typer.echo(comparisons_table(df, metric, vs).to_markdown())
+    elif out["comparisons"]:
+        for c in out["comparisons"]:
+            typer.echo(f"{c['a']} - {c['b']}: diff {c['mean_diff']:+.4f}, t = {c['t']:.3f}, p = {c['p']:.3g}")
+    for w in out["warnings"]:
+        typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
+    if json_out:
+        write_json_atomic(json_out, out)
+
+
+@app.command("report")
+def report(
+    runs_dir: Path = typer.Argument(..., help="Grid directory (with results.parquet)."),
+    out: Path = typer.Option(None, "--out", help="Report directory (default: RUNS_DIR/report)."),
+) -> None:
+    """Write report.md and a self-contained report.html with every table and figure."""
+    from gradcurriculum.experiments.grid import GridError
+    from gradcurriculum.experiments.report import build_report
+
+    try:
+        rep = build_report(runs_dir, out or runs_dir / "report")
+    except GridError as e:
+        _fail(str(e))
+    typer.echo(f"wrote {rep.out / 'report.html'} ({len(rep.tables)} tables, {len(rep.figures)} figures)")
+
+
+@app.command("demo")
+def demo(
+    out: Path = typer.Option(Path("demo"), "--out", help="Directory for the data, the runs and the report."),
+    workers: int = typer.Option(2, help="Processes for data generation and concurrent runs."),
+) -> None:
+    """The main job: simulate the embedded dataset, run the demo grid, write the report (resumes if interrupted)."""
+    from gradcurriculum.experiments.demo import run_demo
+
+    result, report_path = run_demo(out, workers)
+    _print_grid_result(result)
+    typer.echo(f"\nreport: {report_path}")
 # --- end experiments ---
 
 

@@ -48,9 +48,8 @@ def test_every_run_done_and_tidy_results(finished):
     assert len(r) == len(METHODS) * 2 * 9
     curves = pd.read_parquet(result.out / "curves.parquet")
     assert set(curves["epoch"]) == {1, 2}
-    for name in ("tracin", "metadata", "hybrid"):
+    for name in ("tracin", "metadata", "hybrid", "loss"):  # loss: for the correlation table (SPL is online)
         assert (result.out / "scores" / f"{name}.parquet").exists()
-    assert not (result.out / "scores" / "loss.parquet").exists(), "loss_spl is online, it needs no score file"
 
 
 def test_seed_pairing_across_methods(finished):
@@ -135,3 +134,61 @@ def test_ray_backend_local_instance(store, tmp_path):
     result = run_grid(grid_cfg(store, tmp_path / "g", "methods=[uniform,metadata]", "backend=ray"))
     assert not result.failed and len(result.results) == 2 * 2 * 9
     assert np.isfinite(result.results["value"]).all()
+
+
+@pytest.fixture(scope="module")
+def report(finished, tmp_path_factory):
+    from gradcurriculum.experiments.report import build_report
+
+    _, result = finished
+    return build_report(result.out, tmp_path_factory.mktemp("report") / "report")
+
+
+def test_report_tables_figures_and_files(report):
+    names = {t.name for t in report.tables}
+    assert names == {"metrics", "per_seed_plan_ade", "comparisons_plan_ade", "score_correlations"}
+    figs = {name for name, _, _ in report.figures}
+    assert figs == {"heatmap", "scatter_tracin_metadata", "plan_ade_bar", "metrics_dots", "val_curves", "schedule",
+                    "quadrant_examples"}
+    for name in figs:
+        assert (report.out / "figures" / f"{name}.png").exists() and (report.out / "figures" / f"{name}.pdf").exists()
+    for t in names:
+        assert (report.out / "tables" / f"{t}.tex").read_text().count("\\toprule") == 1
+    md = (report.out / "report.md").read_text()
+    assert "## Run inventory" in md and f"{len(METHODS) * 2} done" in md and "torch" in md
+    corr = (report.out / "tables" / "score_correlations.md").read_text()
+    assert "tracin" in corr and "metadata" in corr and "loss" in corr
+
+
+def test_report_html_in_a_real_browser(report):
+    import re
+    import shutil
+    import subprocess
+
+    chromium = shutil.which("chromium") or shutil.which("chromium-browser")
+    if chromium is None:
+        pytest.skip("chromium is not installed (apt-get install chromium; .ci/run installs it)")
+    page = report.out / "report.html"
+    dom = subprocess.run(
+        [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+         "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={report.out / '.chr'}",
+         "--virtual-time-budget=10000", "--dump-dom", page.as_uri()],
+        capture_output=True, text=True, timeout=120, check=True).stdout
+    total = int(re.search(r'data-figures-total="(\d+)"', dom).group(1))
+    loaded = int(re.search(r'data-figures-loaded="(\d+)"', dom).group(1))
+    assert total == len(report.figures) and loaded == total, (loaded, total)
+    for t in report.tables:
+        assert f'id="table-{t.name}"' in dom
+    assert dom.count("<table") >= len(report.tables) + 1  # + the run inventory
+
+
+def test_stats_cli_json(finished, tmp_path):
+    _, result = finished
+    out = tmp_path / "stats.json"
+    r = CliRunner().invoke(app, ["stats", str(result.out / "results.parquet"), "--metric", "plan_ade",
+                                 "--vs", "uniform", "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    doc = json.loads(out.read_text())
+    assert {s["method"] for s in doc["summary"]} == set(METHODS)
+    assert len(doc["comparisons"]) == len(METHODS) - 1 and all(c["b"] == "uniform" for c in doc["comparisons"])
+    assert any("low power" in w for w in doc["warnings"])

@@ -49,7 +49,10 @@ def test_per_seed_and_comparisons(results, tmp_path):
 
 
 def test_correlation_table():
-    rho = pd.DataFrame([[1.0, -0.014], [-0.014, 1.0]], index=["tracin", "meta"], columns=["tracin", "meta"])
-    p = pd.DataFrame([[0.0, 0.31], [0.31, 0.0]], index=rho.index, columns=rho.columns)
-    md = correlation_table(rho, p).to_markdown()
-    assert "-0.014 (p=0.31)" in md
+    pairs = pd.DataFrame([{"a": "tracin", "b": "metadata", "rho": -0.014, "p": 0.31, "n": 5148},
+                          {"a": "tracin", "b": "loss", "rho": 0.155, "p": 1e-9, "n": 5148}])
+    t = correlation_table(pairs)
+    md = t.to_markdown()
+    assert "-0.014 (p=0.31)" in md and "5148 training scenarios" in t.caption
+    assert t.frame.loc["metadata", "tracin"] == t.frame.loc["tracin", "metadata"]
+    assert t.frame.loc["loss", "metadata"] == ""

@@ -307,6 +307,13 @@ def needed_scores(methods: list[str]) -> set[str]:
     return need
 
 
+def scores_to_compute(methods: list[str]) -> set[str]:
+    """What the methods need, plus the reference model's loss whenever TracIn is computed anyway
+    (one cheap forward pass; the paper correlates TracIn with it)."""
+    need = needed_scores(methods)
+    return need | {"loss"} if "tracin" in need else need
+
+
 def reference_checkpoint(cfg: GridConfig, need: set[str]) -> tuple[Path | None, list[RunOutcome]]:
     """The checkpoint scores come from: given, or the uniform run of the first seed (trained first)."""
     if not need - {"metadata"}:
@@ -361,7 +368,7 @@ def run_grid(cfg: GridConfig) -> GridResult:
     t0 = time.time()
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     check_grid_dir(cfg)
-    need = needed_scores(cfg.methods)
+    need = scores_to_compute(cfg.methods)
 
     # 1. The reference model, and 2. the scores every curriculum reads (computed once, shared).
     ckpt, outcomes = reference_checkpoint(cfg, need)

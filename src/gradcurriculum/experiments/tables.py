@@ -105,10 +105,14 @@ def comparisons_table(results: pd.DataFrame, metric: str = "plan_ade", vs: str |
     return Table(f"comparisons_{metric}", caption, frame)
 
 
-def correlation_table(correlations: pd.DataFrame, pvalues: pd.DataFrame | None = None) -> Table:
-    """Spearman rho between score tables (square frames indexed by score name)."""
-    frame = correlations.map(lambda v: f"{v:+.3f}")
-    if pvalues is not None:
-        frame = frame.combine(pvalues, lambda a, p: a.str.cat(p.map(lambda x: f" (p={x:.2g})"), sep=""))
-    return Table("score_correlations", "Spearman rank correlation between scores over all training scenarios "
-                 "(p-values in parentheses).", frame)
+def correlation_table(pairs: pd.DataFrame) -> Table:
+    """Spearman rho (p) between score tables, from ``valuation.analysis.correlation_table``'s pairs (a, b, rho, p)."""
+    names = list(dict.fromkeys([*pairs["a"], *pairs["b"]]))
+    frame = pd.DataFrame("", index=names, columns=names)
+    for n in names:
+        frame.loc[n, n] = "1"
+    for r in pairs.itertuples():
+        frame.loc[r.a, r.b] = frame.loc[r.b, r.a] = f"{r.rho:+.3f} (p={r.p:.2g})"
+    n = int(pairs["n"].iloc[0]) if "n" in pairs and len(pairs) else 0
+    return Table("score_correlations", f"Spearman rank correlation between scores over the {n} training scenarios "
+                 "(p-values in parentheses; exact permutation p for small n).", frame)

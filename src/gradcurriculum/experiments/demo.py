@@ -1,0 +1,44 @@
+"""The one-command demo: embedded data -> the demo grid -> the report, resumable at every stage.
+
+    gradcurriculum demo --out demo
+
+    demo/data/      the synthetic store (reused if it is already there with the same settings)
+    demo/runs/      the grid (DONE runs are skipped, others resume)
+    demo/report/    report.md, report.html, tables/, figures/
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from gradcurriculum.experiments.grid import GridResult, load_grid_config, run_grid
+from gradcurriculum.experiments.report import build_report
+
+# Sized so the whole grid (7 methods x 3 seeds on the demo planner) takes about 15 minutes
+# on a 2-core CPU while the curricula still see a long-tailed, nuPlan-like mix.
+DEMO_TRAIN, DEMO_VAL, DEMO_SEED = 1200, 300, 0
+
+
+def ensure_demo_data(root: Path, workers: int) -> Path:
+    from gradcurriculum.scenario.sources.synthetic import synthesize_store
+
+    data = root / "data"
+    schema = data / "schema.json"
+    if schema.exists():
+        counts = json.loads(schema.read_text()).get("counts", {}).get("split", {})
+        if counts == {"train": DEMO_TRAIN, "val": DEMO_VAL}:
+            return data
+        raise FileExistsError(f"{data} holds another dataset ({counts}); remove it or use another --out")
+    return synthesize_store(data, DEMO_TRAIN, DEMO_VAL, DEMO_SEED, None, workers)
+
+
+def run_demo(out: str | Path = "demo", workers: int = 2, overrides: list[str] | None = None
+             ) -> tuple[GridResult, Path]:
+    root = Path(out)
+    data = ensure_demo_data(root, workers)
+    cfg = load_grid_config("demo", [f"data={data}", f"out={root / 'runs'}", f"max_parallel={workers}",
+                                    *(overrides or [])])
+    result = run_grid(cfg)
+    report = build_report(root / "runs", root / "report")
+    return result, report.out / "report.html"
