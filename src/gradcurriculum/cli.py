@@ -306,6 +306,8 @@ def data_import_nuplan(
     map_version: str = typer.Option("nuplan-maps-v1.0", "--map-version", help="Maps metadata (<root>/<name>.json)."),
     split: str = typer.Option("train", "--split", help="Split recorded in the manifest."),
     keep_invalid_goals: bool = typer.Option(False, "--keep-invalid-goals", help="Keep scenes without a goal pose."),
+    backend: str = typer.Option("local", "--backend", help="local (process pool) or ray (one task per log)."),
+    address: str = typer.Option(None, "--address", help="Ray cluster address (default: a local Ray instance)."),
     overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
 ) -> None:
     """Convert nuPlan logs (.db) + maps (.gpkg) into a store, GameFormer features (devkit scenario selection)."""
@@ -315,9 +317,10 @@ def data_import_nuplan(
         report = import_nuplan(
             db, maps, out, types=types, per_type=per_type, limit=limit, min_spacing_s=min_spacing, shuffle=shuffle,
             seed=seed, remove_invalid_goals=not keep_invalid_goals, workers=workers, skip_invalid=skip_invalid,
-            npz_out=npz_out, overwrite=overwrite, map_version=map_version, split=split,
+            npz_out=npz_out, overwrite=overwrite, map_version=map_version, split=split, backend=backend,
+            address=address,
         )
-    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError, RuntimeError) as e:
         _fail(str(e))
     for msg in report.skipped:
         typer.secho(f"skipped: {msg}", fg=typer.colors.YELLOW, err=True)

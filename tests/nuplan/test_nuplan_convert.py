@@ -222,6 +222,17 @@ def test_two_workers_give_the_same_store(world, tmp_path):
     assert len(a) == 8 and a.content_hash == b.content_hash
 
 
+def test_ray_backend_gives_the_same_store(world, tmp_path):
+    pytest.importorskip("ray")
+    db2 = fx.write_log_db(tmp_path / "logs" / "b.db", replace(fx.LogSpec(name="b")))
+    dbs = [world["db"], db2]
+    import_nuplan(dbs, world["maps"], tmp_path / "local", progress=False, workers=1)
+    r = runner.invoke(app, ["data", "import-nuplan", "--db", str(world["db"]), "--db", str(db2), "--maps",
+                            str(world["maps"]), "--out", str(tmp_path / "ray"), "--backend", "ray", "--workers", "2"])
+    assert r.exit_code == 0, r.output
+    assert ScenarioStore(tmp_path / "ray").content_hash == ScenarioStore(tmp_path / "local").content_hash
+
+
 def test_cli_import_and_bad_inputs(world, tmp_path):
     logs = tmp_path / "logs"
     logs.mkdir()

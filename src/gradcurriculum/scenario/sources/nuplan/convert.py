@@ -16,13 +16,13 @@ from __future__ import annotations
 
 import shutil
 from dataclasses import dataclass, field
-from multiprocessing import Pool
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
 from gradcurriculum.io import publish_dir, temp_dir_beside
+from gradcurriculum.parallel import task_map
 from gradcurriculum.scenario.contract import MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, UNKNOWN
 from gradcurriculum.scenario.features import WorldScene, extract_features, wrap_angle
 from gradcurriculum.scenario.sources.gameformer_npz import sample_to_npz_arrays
@@ -272,6 +272,8 @@ def import_nuplan(
     workers: int = 1,
     skip_invalid: bool = False,
     npz_out: str | Path | None = None,
+    backend: str = "local",
+    address: str | None = None,
     overwrite: bool = False,
     progress: bool = True,
     map_version: str = DEFAULT_MAP_VERSION,
@@ -294,11 +296,9 @@ def import_nuplan(
             raise NuPlanImportError(msg)
         skipped.append(msg)
 
-    pool = Pool(workers) if workers > 1 else None
-    try:
+    with task_map(backend, workers, address) as imap:
         # Pass 1: candidate anchors per log (cheap), and the map of each log must exist.
-        scans = (pool.imap(_scan_job, [(f, type_list, remove_invalid_goals) for f in files]) if pool
-                 else map(_scan_job, [(f, type_list, remove_invalid_goals) for f in files]))
+        scans = imap(_scan_job, [(f, type_list, remove_invalid_goals) for f in files])
         candidates: list[Candidate] = []
         map_ok: dict[str, str | None] = {}
         for path, (cands, error) in tqdm(zip(files, scans, strict=True), total=len(files), desc="scan nuplan logs",
@@ -338,7 +338,7 @@ def import_nuplan(
         by_type: dict[str, int] = {}
         try:
             with StoreWriter(out_dir, overwrite=overwrite) as writer:
-                results = pool.imap(_convert_job, jobs) if pool else map(_convert_job, jobs)
+                results = imap(_convert_job, jobs)
                 with tqdm(total=len(selected), desc="convert nuplan", unit="scn", disable=not progress) as bar:
                     for (samples, errors), n in results:
                         for msg in errors:
@@ -358,9 +358,6 @@ def import_nuplan(
             if npz_tmp is not None:
                 shutil.rmtree(npz_tmp, ignore_errors=True)
             raise
-    finally:
-        if pool:
-            pool.terminate()
     return NuPlanImportReport(
         logs=len(files), candidates=len(candidates), selected=len(selected),
         written=sum(by_type.values()), skipped=skipped, by_type=by_type,
