@@ -320,7 +320,7 @@ def data_import_nuplan(
             npz_out=npz_out, overwrite=overwrite, map_version=map_version, split=split, backend=backend,
             address=address,
         )
-    except (ValueError, FileNotFoundError, FileExistsError, ImportError, RuntimeError) as e:
+    except (ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
         _fail(str(e))
     for msg in report.skipped:
         typer.secho(f"skipped: {msg}", fg=typer.colors.YELLOW, err=True)

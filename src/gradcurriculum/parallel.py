@@ -36,24 +36,30 @@ def task_map(backend: str = "local", workers: int = 1, address: str | None = Non
         pool.terminate()
 
 
-def _ray_map(address: str | None, workers: int):
+@contextlib.contextmanager
+def ray_session(address: str | None = None, num_cpus: int | None = None):
+    """Ray, initialised here unless the caller already did (then left running); yields the module."""
     try:
         import ray
     except ImportError:
-        raise RuntimeError("backend 'ray' needs Ray: pip install 'gradcurriculum[ray]'") from None
+        raise ImportError("backend 'ray' needs Ray: pip install 'gradcurriculum[ray]'") from None
     started = not ray.is_initialized()
     if started:
         ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                 **({} if address else {"num_cpus": max(1, workers)}))
-
-    def imap(fn, items):
-        task = ray.remote(num_cpus=1, max_retries=0)(fn)
-        refs = [task.remote(item) for item in items]
-        for ref in refs:  # in submission order; later tasks keep running meanwhile
-            yield ray.get(ref)
-
+                 **({} if address else {"num_cpus": max(1, num_cpus or 1)}))
     try:
-        yield imap
+        yield ray
     finally:
         if started:
             ray.shutdown()
+
+
+def _ray_map(address: str | None, workers: int):
+    with ray_session(address, workers) as ray:
+        def imap(fn, items):
+            task = ray.remote(num_cpus=1, max_retries=0)(fn)
+            refs = [task.remote(item) for item in items]
+            for ref in refs:  # in submission order; later tasks keep running meanwhile
+                yield ray.get(ref)
+
+        yield imap

@@ -13,17 +13,6 @@ def _store(path, n_train=12, n_val=4):
     return write_store(path, make_items(n_train, seed=1) + make_items(n_val, seed=2, split="val"))
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_torch_thread():
-    """The tiny planner runs fastest on one thread, and a shared 2-core machine is often busy."""
-    import torch
-
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.fixture(scope="module")
 def store_dir(tmp_path_factory):
     """12 train + 4 val scenarios, shared by the tests of one module (read-only)."""

@@ -3,19 +3,9 @@
 from __future__ import annotations
 
 import pytest
-import torch
 from valhelpers import duplicate_item, save_checkpoint, tiny_model  # noqa: F401
 
 from scenes import make_items
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """One intra-op thread: on a shared 2-core machine, oversubscribed OpenMP makes small ops 50x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 @pytest.fixture(scope="module")

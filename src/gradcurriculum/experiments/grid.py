@@ -219,17 +219,11 @@ def launch_local(specs: list[RunSpec], max_parallel: int, progress: bool = True)
 
 def launch_ray(specs: list[RunSpec], address: str | None, threads: int, progress: bool = True) -> list[RunOutcome]:
     """One Ray task per run (one GPU each where the cluster has GPUs)."""
-    try:
-        import ray
-    except ImportError:
-        raise GridError("backend 'ray' needs Ray: pip install 'gradcurriculum[ray]'") from None
     from tqdm import tqdm
 
-    started = not ray.is_initialized()
-    if started:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False,
-                 **({} if address else {"num_cpus": os.cpu_count()}))
-    try:
+    from gradcurriculum.parallel import ray_session
+
+    with ray_session(address, os.cpu_count()) as ray:
         gpus = 1 if ray.cluster_resources().get("GPU", 0) >= 1 else 0
         task = ray.remote(num_cpus=threads, num_gpus=gpus, max_retries=0)(execute_run)
         pending = [task.remote(s) for s in specs]
@@ -240,14 +234,14 @@ def launch_ray(specs: list[RunSpec], address: str | None, threads: int, progress
                 outcomes.extend(ray.get(done))
                 bar.update(len(done))
         return outcomes
-    finally:
-        if started:
-            ray.shutdown()
 
 
 def launch(specs: list[RunSpec], cfg: GridConfig) -> list[RunOutcome]:
     if cfg.backend == "ray":
-        return launch_ray(specs, cfg.address, cfg.threads_per_run, cfg.progress)
+        try:
+            return launch_ray(specs, cfg.address, cfg.threads_per_run, cfg.progress)
+        except ImportError as e:
+            raise GridError(str(e)) from None
     return launch_local(specs, parallelism(cfg), cfg.progress)
 
 
