@@ -17,20 +17,9 @@ data_app = typer.Typer(help="Create, import, export and inspect scenario stores.
 app.add_typer(data_app, name="data")
 
 
-def _register_optional(module: str, name: str) -> None:
-    """Sub-apps that live beside their library code (``<package>/cli.py``), added when importable."""
-    import importlib
+from gradcurriculum.valuation.cli import app as score_app  # noqa: E402 (verbs beside their library code)
 
-    try:
-        sub = importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name != module:
-            raise
-        return
-    app.add_typer(sub.app, name=name)
-
-
-_register_optional("gradcurriculum.valuation.cli", "score")
+app.add_typer(score_app, name="score")
 
 
 def _fail(message: str) -> None:

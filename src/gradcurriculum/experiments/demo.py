@@ -15,9 +15,9 @@ from pathlib import Path
 from gradcurriculum.experiments.grid import GridResult, load_grid_config, run_grid
 from gradcurriculum.experiments.report import build_report
 
-# Sized so the whole grid (7 methods x 3 seeds on the demo planner) takes about 15 minutes
-# on a 2-core CPU while the curricula still see a long-tailed, nuPlan-like mix.
-DEMO_TRAIN, DEMO_VAL, DEMO_SEED = 1200, 300, 0
+# Sized so the whole grid (7 methods x 3 seeds, the tiny planner) takes about 15 minutes on a
+# 2-core CPU while the curricula still see the long-tailed, nuPlan-like default mix.
+DEMO_TRAIN, DEMO_VAL, DEMO_SEED = 800, 200, 0
 
 
 def ensure_demo_data(root: Path, workers: int) -> Path:

@@ -76,10 +76,11 @@ GRID_PRESETS: dict[str, dict] = {
     # Seconds per run: for tests.
     "tiny": {"train": ["preset=tiny", "epochs=3", "batch_size=4", "accumulate=1", "lr=1e-3", "lr_step_epochs=2"],
              "e_warm": 1, "e_ramp": 2},
-    # The main job on a 2-core CPU (about 15 minutes for the whole grid on 1,200 + 300 scenarios).
-    "demo": {"train": ["preset=demo", "epochs=8", "batch_size=16", "accumulate=1", "lr=1e-3", "lr_step_epochs=3",
-                       "weight_decay=1e-4"],
-             "e_warm": 2, "e_ramp": 5},
+    # The main job on a 2-core CPU: the whole default grid (7 methods x 3 seeds) in about 15 minutes
+    # on the demo data (800 + 200 scenarios). The tiny planner keeps the level-k structure and
+    # trains ~80 scenarios/s on one thread; 5 epochs, the schedule compressed accordingly.
+    "demo": {"train": ["preset=tiny", "epochs=5", "batch_size=16", "accumulate=1", "lr=2e-3", "lr_step_epochs=3"],
+             "e_warm": 1, "e_ramp": 3},
     # A serious CPU experiment (hours): the cpu planner, the paper's schedule compressed to 12 epochs.
     "cpu": {"train": ["preset=cpu", "epochs=12", "batch_size=16", "accumulate=2", "lr=5e-4", "lr_step_epochs=4"],
             "e_warm": 2, "e_ramp": 6},

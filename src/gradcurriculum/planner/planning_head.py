@@ -61,6 +61,13 @@ class PlanningHead(nn.Module):
             nn.Linear(2 * cfg.d_model, cfg.plan_hidden), nn.ELU(), nn.Dropout(cfg.dropout),
             nn.Linear(cfg.plan_hidden, cfg.horizon * 2),
         )
+        # Start from near-zero controls, i.e. about the constant-velocity plan, instead of random
+        # ones: random outputs mostly land beyond the clip limits, where the clamp passes no
+        # gradient, and the plan then learns slowly (tiny preset, 800 synthetic scenarios, 5 epochs:
+        # planADE 16.1 m with the default init, 4.9 m with this one). Not exactly zero, so every
+        # earlier layer still gets a gradient at the first step.
+        nn.init.normal_(self.controls[-1].weight, std=1e-3)
+        nn.init.zeros_(self.controls[-1].bias)
 
     def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                 ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
