@@ -192,3 +192,36 @@ def test_stats_cli_json(finished, tmp_path):
     assert {s["method"] for s in doc["summary"]} == set(METHODS)
     assert len(doc["comparisons"]) == len(METHODS) - 1 and all(c["b"] == "uniform" for c in doc["comparisons"])
     assert any("low power" in w for w in doc["warnings"])
+
+
+def test_grid_killed_mid_way_resumes(store, tmp_path):
+    """kill -9 the whole grid (driver and pool workers) once a run is DONE; a rerun finishes the rest."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "g"
+    cmd = [sys.executable, "-m", "gradcurriculum.cli", "experiment", "run", "--preset", "tiny", "--data", str(store),
+           "--out", str(out), "--methods", "uniform,metadata", "--seeds", "1,2", "max_parallel=1", "progress=false",
+           "train.epochs=3"]
+    proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    try:
+        while time.time() < deadline and proc.poll() is None:
+            if (run_dir_of(out, "uniform", 1) / "DONE").exists() and \
+                    any((out / "metadata").glob("seed=*/metrics.jsonl")):
+                break
+            time.sleep(0.2)
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait()
+    assert (run_dir_of(out, "uniform", 1) / "DONE").exists(), "the grid did not get far enough before the deadline"
+    assert not (out / "results.parquet").exists()
+    done_before = (run_dir_of(out, "uniform", 1) / "best.ckpt").stat().st_mtime_ns
+    result = run_grid(grid_cfg(store, out, "methods=[uniform,metadata]", "max_parallel=1", "train.epochs=3"))
+    assert not result.failed and len(result.results) == 4 * 9
+    assert (run_dir_of(out, "uniform", 1) / "best.ckpt").stat().st_mtime_ns == done_before
+    for m, s in [("metadata", 1), ("metadata", 2), ("uniform", 2)]:
+        epochs = [json.loads(x)["epoch"] for x in (run_dir_of(out, m, s) / "metrics.jsonl").read_text().splitlines()]
+        assert epochs == [1, 2, 3], (m, s, epochs)

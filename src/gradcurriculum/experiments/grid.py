@@ -271,7 +271,13 @@ def _grid_identity(cfg: GridConfig) -> dict:
     d = dataclasses.asdict(cfg)
     for k in ("methods", "seeds", "backend", "address", "max_parallel", "threads_per_run", "progress", "out"):
         d.pop(k)
+    d["train"] = _effective_overrides(d["train"])
     return d
+
+
+def _effective_overrides(overrides: list[str]) -> dict[str, str]:
+    """key=value overrides as {key: value}, the last of repeated keys winning (as in load_config)."""
+    return dict(o.split("=", 1) for o in overrides)
 
 
 def check_grid_dir(cfg: GridConfig) -> None:
@@ -281,6 +287,7 @@ def check_grid_dir(cfg: GridConfig) -> None:
     mine = _grid_identity(cfg)
     if path.exists():
         theirs = {k: v for k, v in OmegaConf.to_container(OmegaConf.load(path)).items() if k in mine}
+        theirs["train"] = _effective_overrides(theirs.get("train", []))
         theirs = {**mine, **theirs}
         diff = sorted(k for k in mine if theirs.get(k) != mine[k])
         if diff:
