@@ -76,6 +76,8 @@ class Rollout:
     front: np.ndarray  # (N,) [m] reference point -> front bumper
     parked: np.ndarray  # (N,) bool
     scene: WorldScene | None = None
+    velocity: np.ndarray | None = None  # (N, T, 2) local-frame velocity of the reference point [m/s]
+    observed: np.ndarray | None = None  # (K,) the rollout agent behind each of the scene's K agents
 
     def box_centres(self) -> np.ndarray:
         """(N, T, 2) bounding-box centres (the ego's is ahead of its rear axle)."""
@@ -106,12 +108,15 @@ class Batch:
     all networks are flattened one after another (``pair_index``).
     """
 
-    def __init__(self, specs: list[ScenarioSpec]):
+    def __init__(self, specs: list[ScenarioSpec], t_end: float = T_END, free_ego: bool = False):
         self.specs = specs
         self.b = len(specs)
+        # Simulated time may run past T_END (closed-loop evaluation restarts a scenario and runs it
+        # longer); everything up to T_END is the same as with the default, see ``extend_zones``.
+        self.n_steps = max(N_STEPS, int(round((t_end - T_START) / DT_SIM)))
         self._join_networks()
         self._join_agents()
-        self._conflict_zones()
+        self._conflict_zones(free_ego=free_ego)
         self._signals()
         # Lane-change shadows: a changing vehicle also occupies its old lane for a while. Node ids:
         # agents are 0..M-1, shadow k is M + k; a node is live while its agent is (and the shadow lasts).
@@ -211,16 +216,23 @@ class Batch:
         self.lc_wait = np.zeros(m, dtype=bool)  # a wanted lane change is waiting for a gap
         self.lc_w = np.repeat([sp.net.lane_width for sp in specs], self.count)
 
-    def _conflict_zones(self) -> None:
-        """Zone entries among every route each agent might take (its route and lane-change targets)."""
+    def _conflict_zones(self, duration: float = T_END - T_START, free_ego: bool = False) -> None:
+        """Zone entries among every route each agent might take (its route and lane-change targets).
+
+        ``duration`` [s]: simulated time the reach of every agent is computed for; ``free_ego``:
+        the ego (agent 0 of each scenario) may be on any lane-change target of its route.
+        """
         specs, p = self.specs, self.p
-        reach = (np.minimum(1.2 * np.maximum(self.v, p["v_des"]) + 2.0, self.v_max)) * (T_END - T_START) + 20.0
+        reach = (np.minimum(1.2 * np.maximum(p["v"].astype(float), p["v_des"]) + 2.0, self.v_max)) * duration + 20.0
         parts = []
         for b, sp in enumerate(specs):
             lo, hi = self.first[b], self.first[b] + self.count[b]
             base = self.route_base[self.net_of[b]]
             local = p["route"][lo:hi] - base
             can_lc = self.mobil[lo:hi] | (self.lc_side[lo:hi] >= 0)
+            if free_ego:
+                can_lc = can_lc.copy()
+                can_lc[0] = True
             sets = [sp.net.lc_family[r] if c else {int(r)} for r, c in zip(local, can_lc)]
             parts.append(ZoneEntries.build(sp.net, sets, self.s[lo:hi], reach[lo:hi]).shifted(int(lo), int(base)))
         ends = np.cumsum([len(x.i) for x in parts]).tolist()
@@ -230,12 +242,21 @@ class Batch:
     def _signals(self) -> None:
         """Light states at every dynamics step, rows (scenario, group 0 | 1 | none = always green)."""
         specs = self.specs
-        times = T_START + DT_SIM * np.arange(N_STEPS + 1)
-        self.lights = np.full((self.b, 3, N_STEPS + 1), GREEN, dtype=np.int64)
+        times = T_START + DT_SIM * np.arange(self.n_steps + 1)
+        self.lights = np.full((self.b, 3, self.n_steps + 1), GREEN, dtype=np.int64)
         for b, sp in enumerate(specs):
             if sp.signals is not None:
                 self.lights[b, :2] = sp.signals.states(times, sp.signal_offset)
-        self.lights = self.lights.reshape(self.b * 3, N_STEPS + 1)
+        self.lights = self.lights.reshape(self.b * 3, self.n_steps + 1)
+
+    def extend_zones(self, free_ego: bool = False) -> None:
+        """Rebuild the conflict-zone entries for the whole ``t_end`` (and refresh the near subset).
+
+        Called once simulated time reaches T_END, so that a longer simulation is identical to the
+        default one up to T_END (the default's entries are built for 12 s of reach).
+        """
+        self._conflict_zones(self.n_steps * DT_SIM, free_ego)
+        self.zones.refresh(self.route, ~self.gone, self.s, self.v)
 
     # ------------------------------------------------------------ bookkeeping
     def _nodes(self, b: int):
@@ -490,34 +511,56 @@ def simulate(spec: ScenarioSpec) -> Rollout:
     return simulate_batch([spec])[0]
 
 
-def simulate_batch(specs: list[ScenarioSpec]) -> list[Rollout]:
-    """Run the traffic of several independent scenarios together and record 101 frames each."""
-    bt = Batch(specs)
+def simulate_batch(specs: list[ScenarioSpec], t_end: float = T_END) -> list[Rollout]:
+    """Run the traffic of several independent scenarios together and record 101 frames each.
+
+    ``t_end`` > T_END [s] records more frames (closed-loop evaluation's log). The first 100 are
+    the same as with the default; the default's last frame (t = T_END) holds the state before the
+    decisions taken at that instant (lane changes, spawns), a longer run's frame after them. The
+    scene is always the default's (101 frames, the same bytes).
+    """
+    bt = Batch(specs, t_end)
+    n_steps = bt.n_steps
     names = ("route", "s", "v", "acc", "alive", "lc_t0", "lc_d0", "lc_T", "light")
     rec = {name: [] for name in names}
-    for k in range(N_STEPS + 1):
+    head = None
+    for k in range(n_steps + 1):
         t = T_START + k * DT_SIM
         bt.expire_shadows(t)
-        if k < N_STEPS:
+        if k == N_STEPS < n_steps:  # what the default simulation records last, for the scene
+            head = {name: v[:] for name, v in rec.items()}
+            _record(bt, k, head)
+            bt.extend_zones()
+        if k < n_steps:
             bt.decide(k)  # may switch routes (lane changes) at t before moving
         if k >= REC_FROM:
-            rec["route"].append(bt.route.copy())
-            rec["s"].append(bt.s.copy())
-            rec["v"].append(bt.v.copy())
-            rec["acc"].append(bt.acc.copy())
-            rec["alive"].append(bt.alive())
-            rec["lc_t0"].append(bt.lc_t0.copy())
-            rec["lc_d0"].append(bt.lc_d0.copy())
-            rec["lc_T"].append(bt.lc_T.copy())
-            rec["light"].append(bt.lights[bt.light_row, k])
-        if k < N_STEPS:
+            _record(bt, k, rec)
+        if k < n_steps:
             bt.integrate()
-    return _render(bt, {name: np.stack(v, axis=1) for name, v in rec.items()})  # (M, 51) each
+    out = _render(bt, {name: np.stack(v, axis=1) for name, v in rec.items()})  # (M, 51) each
+    if head is not None:
+        for ro, short in zip(out, _render(bt, {name: np.stack(v, axis=1) for name, v in head.items()})):
+            ro.scene, ro.observed = short.scene, short.observed
+    return out
+
+
+def _record(bt: Batch, k: int, rec: dict[str, list]) -> None:
+    """Append the recorded quantities of dynamics state k."""
+    rec["route"].append(bt.route.copy())
+    rec["s"].append(bt.s.copy())
+    rec["v"].append(bt.v.copy())
+    rec["acc"].append(bt.acc.copy())
+    rec["alive"].append(bt.alive())
+    rec["lc_t0"].append(bt.lc_t0.copy())
+    rec["lc_d0"].append(bt.lc_d0.copy())
+    rec["lc_T"].append(bt.lc_T.copy())
+    rec["light"].append(bt.lights[bt.light_row, k])
 
 
 def _render(bt: Batch, rec: dict[str, np.ndarray]) -> list[Rollout]:
     """Dynamics states every 0.2 s -> exact constant-acceleration kinematics every 0.1 s."""
-    kk = np.arange(NUM_T)
+    n_t = 2 * rec["s"].shape[1] - 1  # NUM_T unless the simulation ran past T_END
+    kk = np.arange(n_t)
     q, tau = kk // 2, (kk % 2) * DT_REC  # (T,) dynamics state index, time since it
     v0, a0 = rec["v"][:, q], rec["acc"][:, q]  # (M, T)
     v1 = v0 + a0 * tau
@@ -528,7 +571,32 @@ def _render(bt: Batch, rec: dict[str, np.ndarray]) -> list[Rollout]:
     route = rec["route"][:, q]
     alive = rec["alive"][:, q] & ((tau == 0.0) | rec["alive"][:, np.minimum(q + 1, q[-1])])
     t = T_REC + DT_REC * kk  # (T,) [s]
+    x, y, heading, h, kap, lateral, d_dot, d_ddot, changing = _frames(bt, route, s, speed, t, rec["lc_t0"][:, q],
+                                                                      rec["lc_d0"][:, q], rec["lc_T"][:, q])
+    xy = np.stack([x, y], axis=-1)
+    size = np.stack([bt.p["length"], bt.p["width"]], -1)
+    groups_now = bt.lights.reshape(bt.b, 3, -1)[:, :2, int(round((0.0 - T_START) / DT_SIM))]  # (B, 2) at t = 0
+    out = []
+    for b, spec in enumerate(bt.specs):
+        a = slice(bt.first[b], bt.first[b] + bt.count[b])
+        local_route = route[a] - bt.route_base[bt.net_of[b]]
+        ro = Rollout(spec, t, xy[a], heading[a], speed[a], accel[a], alive[a], local_route, s[a], lateral[a],
+                     rec["light"][a][:, q], changing[a], bt.kind[a], size[a], bt.f_off[a], bt.parked[a])
+        ch, sh = np.cos(h[a]), np.sin(h[a])
+        ro.velocity = np.stack([speed[a] * ch - d_dot[a] * sh, speed[a] * sh + d_dot[a] * ch], axis=-1)
+        if n_t == NUM_T:  # (a longer rollout gets the scene of its first 101 frames, simulate_batch)
+            ro.scene = _scene(spec, ro, h[a], kap[a], d_dot[a], d_ddot[a], groups_now[b])
+        out.append(ro)
+    return out
 
+
+def _frames(bt: Batch, route, s, speed, t, lc_t0, lc_d0, lc_T):
+    """Poses of agents at arc lengths ``s`` (M, T) on global routes ``route`` (M, T) at times ``t`` (T,).
+
+    ``lc_*`` (M, T): the lane-change state in effect. Returns (M, T) arrays x, y, heading (local
+    map frame, reference point), the route tangent h, its curvature, the lateral offset and its
+    first and second time derivatives, and whether a lane change is under way.
+    """
     # Route geometry at s: one binary search, then linear interpolation of x, y, heading, curvature.
     # (Weights from route-local arc lengths, so that the result does not depend on the batch.)
     s_route = np.clip(s, 0.0, bt.route_length[route])
@@ -542,9 +610,9 @@ def _render(bt: Batch, rec: dict[str, np.ndarray]) -> list[Rollout]:
     lateral = np.broadcast_to(bt.p["d_bias"][:, None], s.shape).copy()
     d_dot, d_ddot = np.zeros_like(s), np.zeros_like(s)
     changing = np.zeros(s.shape, dtype=bool)
-    lc = np.flatnonzero(np.isfinite(rec["lc_t0"]).any(1))
+    lc = np.flatnonzero(np.isfinite(lc_t0).any(1))
     if lc.size:
-        lc_t0, d0, dur = rec["lc_t0"][lc][:, q], rec["lc_d0"][lc][:, q], rec["lc_T"][lc][:, q]
+        lc_t0, d0, dur = lc_t0[lc], lc_d0[lc], lc_T[lc]
         prof, dprof, ddprof = _quintic(np.clip((t[None, :] - lc_t0) / dur, 0.0, 1.0))
         changing[lc] = (t[None, :] > lc_t0) & (t[None, :] < lc_t0 + dur)
         lateral[lc] += d0 * prof
@@ -557,18 +625,7 @@ def _render(bt: Batch, rec: dict[str, np.ndarray]) -> list[Rollout]:
     heading = h.copy()
     if lc.size:
         heading[lc] += np.arctan2(d_dot[lc], np.maximum(speed[lc], 1.0))
-    xy = np.stack([x, y], axis=-1)
-    size = np.stack([bt.p["length"], bt.p["width"]], -1)
-    groups_now = bt.lights.reshape(bt.b, 3, -1)[:, :2, int(round((0.0 - T_START) / DT_SIM))]  # (B, 2) at t = 0
-    out = []
-    for b, spec in enumerate(bt.specs):
-        a = slice(bt.first[b], bt.first[b] + bt.count[b])
-        local_route = route[a] - bt.route_base[bt.net_of[b]]
-        ro = Rollout(spec, t, xy[a], heading[a], speed[a], accel[a], alive[a], local_route, s[a], lateral[a],
-                     rec["light"][a][:, q], changing[a], bt.kind[a], size[a], bt.f_off[a], bt.parked[a])
-        ro.scene = _scene(spec, ro, h[a], kap[a], d_dot[a], d_ddot[a], groups_now[b])
-        out.append(ro)
-    return out
+    return x, y, heading, h, kap, lateral, d_dot, d_ddot, changing
 
 
 def _noise_weights() -> np.ndarray:
@@ -603,6 +660,7 @@ def _scene(spec: ScenarioSpec, ro: Rollout, h_path, kap, d_dot, d_ddot, groups_n
     keep = np.flatnonzero(valid.any(1))
     valid = valid[keep]
     idx = keep + 1
+    ro.observed = idx
     h = ro.heading[idx]
     ch, sh = np.cos(h_path[idx]), np.sin(h_path[idx])
     vel = np.stack([ro.speed[idx] * ch - d_dot[idx] * sh, ro.speed[idx] * sh + d_dot[idx] * ch], axis=-1)

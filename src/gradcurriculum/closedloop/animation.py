@@ -1,0 +1,102 @@
+"""An animation of one closed-loop rollout: map, agents, the ego's plan and executed path.
+
+Each frame (every ``every``-th 0.1 s step) shows, in the local map frame around the ego:
+lane centrelines (grey) and crosswalks, the stop lines of signalised lanes coloured by their
+light, agents as boxes (vehicles blue, cyclists green, pedestrians purple), the logged
+expert's path (dashed black), the ego's executed path so far (orange), the plan being
+tracked (red), and the ego box (orange). An agent overlapping the ego is drawn red with a
+"collision" label. Written as a GIF with matplotlib's PillowWriter when pillow is
+installed, otherwise as numbered PNG frames in a directory next to ``out_path``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gradcurriculum.closedloop.metrics import box_corners, boxes_overlap, ego_box
+from gradcurriculum.closedloop.simulation import ClosedLoopRollout
+from gradcurriculum.scenario.contract import GREEN, PEDESTRIAN, RED, YELLOW
+from gradcurriculum.sim.expert import EGO_LENGTH, EGO_WIDTH
+from gradcurriculum.sim.roads import CONNECTOR, WALKWAY
+
+KIND_COLOURS = {0: "#0072B2", 1: "#CC79A7", 2: "#009E73"}
+LIGHT_COLOURS = {GREEN: "#009E73", YELLOW: "#E69F00", RED: "#D55E00"}
+
+
+def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int = 2, view_m: float = 45.0,
+                    fps: int = 5) -> Path:
+    """Write the animation; returns the GIF path (or the PNG frame directory)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    ro = rollout
+    net = ro.net
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    ce, he = ego_box(ro.ego)
+    over = boxes_overlap(ce[None], he[None], EGO_LENGTH, EGO_WIDTH, ro.agent_xy, ro.agent_heading,
+                         ro.agent_size[:, None, 0], ro.agent_size[:, None, 1]) & ro.agent_alive  # (N, F)
+    fig, ax = plt.subplots(figsize=(6, 6), dpi=80)
+    frames = list(range(0, len(ro.t), every))
+
+    def draw(f: int) -> None:
+        ax.clear()
+        cx, cy = ro.ego[f, 0], ro.ego[f, 1]
+        for ln in net.lanes:
+            if ln.kind == WALKWAY:
+                continue
+            ax.plot(ln.xy[:, 0], ln.xy[:, 1], color="#bbbbbb", lw=0.8 if ln.kind == CONNECTOR else 1.2, zorder=1)
+            if ln.signal >= 0 and ro.lights:
+                state = ro.lights[ln.signal][f]
+                k = int(np.clip(np.searchsorted(ln.s, max(ln.stop_s, 0.0)), 0, len(ln.xy) - 1))
+                ax.plot(*ln.xy[k], marker="s", ms=5, color=LIGHT_COLOURS.get(int(state), "grey"), zorder=3)
+        for cw in net.crosswalks:
+            ax.fill(cw[:, 0], cw[:, 1], color="#eeeeee", zorder=0)
+        ax.plot(ro.expert[:, 0], ro.expert[:, 1], "k--", lw=0.8, zorder=2, label="expert (log)")
+        ax.plot(ro.ego[: f + 1, 0], ro.ego[: f + 1, 1], color="#E69F00", lw=2.0, zorder=4, label="executed")
+        if f < len(ro.plans):
+            ax.plot(ro.plans[f, :, 0], ro.plans[f, :, 1], color="#D55E00", lw=1.2, zorder=5, label="plan")
+        for j in np.flatnonzero(ro.agent_alive[:, f]):
+            xy = ro.agent_xy[j, f]
+            if abs(xy[0] - cx) > view_m * 1.5 or abs(xy[1] - cy) > view_m * 1.5:
+                continue
+            hit = over[j, f]
+            c = "#D55E00" if hit else KIND_COLOURS.get(int(ro.agent_kind[j]), "grey")
+            poly = box_corners(xy, ro.agent_heading[j, f], *ro.agent_size[j])
+            ax.add_patch(Polygon(poly, closed=True, fc=c, ec="k", lw=0.5, alpha=0.9 if hit else 0.7,
+                                 zorder=9 if hit else 6))  # a colliding agent is drawn over the ego
+            if hit:
+                ax.annotate("collision", xy + 2.5, color="#D55E00", fontsize=8, zorder=10)
+            elif ro.agent_kind[j] != PEDESTRIAN and ro.agent_parked[j]:
+                ax.plot(*xy, "kx", ms=3, zorder=7)
+        ego_poly = box_corners(ce[f], he[f], EGO_LENGTH, EGO_WIDTH)
+        ax.add_patch(Polygon(ego_poly, closed=True, fc="#E69F00", ec="k", lw=0.8, zorder=8))
+        ax.set_xlim(cx - view_m, cx + view_m)
+        ax.set_ylim(cy - view_m, cy + view_m)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(f"{ro.family} ({ro.agents}, {ro.planner})  t = {ro.t[f]:.1f} s  v = {ro.ego[f, 3]:.1f} m/s",
+                     fontsize=8)
+        ax.legend(loc="lower left", fontsize=7)
+
+    try:
+        import PIL  # noqa: F401
+        from matplotlib.animation import FuncAnimation, PillowWriter
+
+        path = out_path if out_path.suffix == ".gif" else out_path.with_suffix(".gif")
+        anim = FuncAnimation(fig, draw, frames=frames)
+        anim.save(path, writer=PillowWriter(fps=fps))
+    except ImportError:
+        path = out_path.with_suffix("")
+        path.mkdir(parents=True, exist_ok=True)
+        for n, f in enumerate(frames):
+            draw(f)
+            fig.savefig(path / f"frame_{n:04d}.png")
+    plt.close(fig)
+    return path
