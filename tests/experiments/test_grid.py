@@ -225,3 +225,21 @@ def test_grid_killed_mid_way_resumes(store, tmp_path):
     for m, s in [("metadata", 1), ("metadata", 2), ("uniform", 2)]:
         epochs = [json.loads(x)["epoch"] for x in (run_dir_of(out, m, s) / "metrics.jsonl").read_text().splitlines()]
         assert epochs == [1, 2, 3], (m, s, epochs)
+
+
+def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finished):
+    from gradcurriculum.experiments.report import build_report
+    from gradcurriculum.scenario.sources.synthetic import synthesize_store
+
+    data = synthesize_store(tmp_path / "syn", 16, 4, seed=0, workers=1, progress=False)
+    cfg = load_grid_config("tiny", [f"data={data}", f"out={tmp_path / 'g'}", "methods=[uniform]", "seeds=[1]",
+                                    "closed_loop=true", "closed_loop_limit=2", "closed_loop_horizon_s=2.0",
+                                    "train.epochs=1", "progress=false"])
+    result = run_grid(cfg)
+    r = result.results.set_index("metric")["value"]
+    assert {"cls_nr", "cls_r", "collision_rate_nr", "collision_rate_r", "progress_nr", "progress_r"} <= set(r.index)
+    assert 0 <= r["cls_nr"] <= 100 and 0 <= r["collision_rate_r"] <= 1
+    rep = build_report(result.out, tmp_path / "report")
+    assert "closed_loop" in {t.name for t in rep.tables}
+    # A store of hand-made (non-synthetic) scenarios cannot be re-simulated: no closed-loop metrics there.
+    assert "cls_nr" not in set(finished[1].results["metric"])

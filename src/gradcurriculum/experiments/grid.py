@@ -65,6 +65,11 @@ class GridConfig:
     tracin_engine: str = "jvp"
     tracin_params: str = "all"
     tracin_checkpoints: str = "best"  # best: single checkpoint (the paper) | all: TracInCP over epoch checkpoints
+    # Closed loop (synthetic stores only): each finished run is also driven in the simulator
+    closed_loop: bool = False
+    closed_loop_limit: int = 16  # validation scenarios (0 = all)
+    closed_loop_horizon_s: float = 8.0
+    closed_loop_replan_every: int = 2  # planner calls every N steps of 0.1 s
     # Training: overrides applied on top of the preset's (key=value, as for `gradcurriculum train`)
     train: list[str] = field(default_factory=list)
     progress: bool = True
@@ -80,7 +85,7 @@ GRID_PRESETS: dict[str, dict] = {
     # on the demo data (800 + 200 scenarios). The tiny planner keeps the level-k structure and
     # trains ~80 scenarios/s on one thread; 5 epochs, the schedule compressed accordingly.
     "demo": {"train": ["preset=tiny", "epochs=5", "batch_size=16", "accumulate=1", "lr=2e-3", "lr_step_epochs=3"],
-             "e_warm": 1, "e_ramp": 3},
+             "e_warm": 1, "e_ramp": 3, "closed_loop": True},
     # A serious CPU experiment (hours): the cpu planner, the paper's schedule compressed to 12 epochs.
     "cpu": {"train": ["preset=cpu", "epochs=12", "batch_size=16", "accumulate=2", "lr=5e-4", "lr_step_epochs=4"],
             "e_warm": 2, "e_ramp": 6},
@@ -146,6 +151,7 @@ class RunSpec:
     mechanism: str
     spl_start_fraction: float
     threads: int
+    closed_loop: tuple[int, float, int] | None = None  # (limit, horizon [s], replan every N steps)
 
 
 @dataclass
@@ -176,9 +182,10 @@ def execute_run(spec: RunSpec) -> RunOutcome:
     failed = run_dir / "FAILED"
     try:
         torch.set_num_threads(spec.threads)
-        if (run_dir / "DONE").exists():
-            return RunOutcome(spec.method, spec.seed, "skipped", 0.0)
         store = ScenarioStore(spec.data)
+        if (run_dir / "DONE").exists():
+            closed_loop_metrics(spec, run_dir, store)
+            return RunOutcome(spec.method, spec.seed, "skipped", 0.0)
         scores = {name: load_scores(path, store).series("score_norm") for name, path in spec.score_files.items()}
         weighting = build_weighting(get_method(spec.method), scores, Schedule(spec.e_warm, spec.e_ramp, spec.w_max),
                                     spec.mechanism, seed=spec.seed, spl_start_fraction=spec.spl_start_fraction)
@@ -186,6 +193,7 @@ def execute_run(spec: RunSpec) -> RunOutcome:
                                     f"seed={spec.seed}", f"weighting={spec.mechanism}", "progress_bar=false"])
         failed.unlink(missing_ok=True)
         train(cfg, weighting)
+        closed_loop_metrics(spec, run_dir, store)
         return RunOutcome(spec.method, spec.seed, "done", time.time() - t0)
     except Exception as e:  # noqa: BLE001 - a failed run is reported, the grid goes on
         message = f"{type(e).__name__}: {e}"
@@ -194,6 +202,28 @@ def execute_run(spec: RunSpec) -> RunOutcome:
         except OSError:
             pass
         return RunOutcome(spec.method, spec.seed, "failed", time.time() - t0, message)
+
+
+CLOSED_LOOP_FILE = "closed_loop.json"
+
+
+def closed_loop_metrics(spec: RunSpec, run_dir: Path, store) -> dict | None:
+    """Closed-loop scores of a finished run's best checkpoint, computed once (``closed_loop.json``)."""
+    path = run_dir / CLOSED_LOOP_FILE
+    if spec.closed_loop is None or path.exists() or set(store.manifest["source"]) != {"synthetic"}:
+        return None
+    from gradcurriculum.closedloop.evaluate import evaluate_closed_loop
+
+    limit, horizon_s, replan = spec.closed_loop
+    out = {}
+    for agents, suffix in (("nonreactive", "nr"), ("reactive", "r")):
+        agg = evaluate_closed_loop(run_dir / "best.ckpt", spec.data, agents=agents, horizon_s=horizon_s,
+                                   limit=limit or None, progress=False, replan_every=replan).aggregate
+        out[f"cls_{suffix}"] = float(agg[f"cls_{suffix}"])
+        out[f"collision_rate_{suffix}"] = float(agg["collision_rate"])
+        out[f"progress_{suffix}"] = float(agg["progress"])
+    write_text_atomic(path, json.dumps(out, indent=2) + "\n")
+    return out
 
 
 # --- launchers -----------------------------------------------------------------------------
@@ -269,7 +299,8 @@ class GridResult:
 def _grid_identity(cfg: GridConfig) -> dict:
     """The fields that decide what the grid's runs compute (methods and seeds may grow)."""
     d = dataclasses.asdict(cfg)
-    for k in ("methods", "seeds", "backend", "address", "max_parallel", "threads_per_run", "progress", "out"):
+    for k in ("methods", "seeds", "backend", "address", "max_parallel", "threads_per_run", "progress", "out",
+              "closed_loop", "closed_loop_limit", "closed_loop_horizon_s", "closed_loop_replan_every"):
         d.pop(k)
     d["train"] = _effective_overrides(d["train"])
     return d
@@ -297,9 +328,11 @@ def check_grid_dir(cfg: GridConfig) -> None:
 
 
 def _spec(cfg: GridConfig, method: str, seed: int, score_files: dict[str, str], run_dir: Path | None = None) -> RunSpec:
+    closed_loop = (cfg.closed_loop_limit, cfg.closed_loop_horizon_s, cfg.closed_loop_replan_every) \
+        if cfg.closed_loop else None
     return RunSpec(method, seed, str(run_dir or run_dir_of(cfg.out, method, seed)), list(cfg.train), score_files,
                    str(cfg.data), cfg.e_warm, cfg.e_ramp, cfg.w_max, cfg.mechanism, cfg.spl_start_fraction,
-                   cfg.threads_per_run)
+                   cfg.threads_per_run, closed_loop)
 
 
 def needed_scores(methods: list[str]) -> set[str]:
@@ -416,6 +449,11 @@ def collect(out: str | Path, methods: list[str], seeds: list[int]) -> tuple[pd.D
                                     "best_epoch": int(best["epoch"]), "wall_time_s": wall})
                 curves += [{"method": m, "seed": s, "epoch": int(r["epoch"]), "metric": metric,
                             "value": float(r[key])} for r in rows if r.get(key) is not None]
+            cl_path = run_dir / CLOSED_LOOP_FILE
+            if cl_path.exists():
+                for metric, value in json.loads(cl_path.read_text()).items():
+                    results.append({"method": m, "seed": s, "metric": metric, "value": float(value),
+                                    "best_epoch": int(best["epoch"]), "wall_time_s": wall})
     cols = ["method", "seed", "metric", "value", "best_epoch", "wall_time_s"]
     return pd.DataFrame(results, columns=cols), pd.DataFrame(curves, columns=cols[:2] + ["epoch", "metric", "value"])
 

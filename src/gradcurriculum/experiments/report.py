@@ -85,6 +85,15 @@ def build_report(grid_dir: str | Path, out: str | Path) -> Report:
     metrics = ["plan_ade", "plan_fde", "plan_ahe", "plan_fhe", "pred_ade", "pred_fde"]
     main = results[results["metric"].isin(metrics)]
     report.tables += [metrics_table(main), per_seed_table(main, "plan_ade")]
+    closed = [m for m in ("cls_nr", "cls_r", "collision_rate_nr", "collision_rate_r", "progress_nr", "progress_r")
+              if m in set(results["metric"])]
+    if closed:
+        t = metrics_table(results[results["metric"].isin(closed)], closed, name="closed_loop")
+        t.caption = (f"Closed loop in the embedded simulator (NR: non-reactive agents, R: reactive; "
+                     f"{cfg.get('closed_loop_limit', 0) or 'all'} validation scenarios, "
+                     f"{cfg.get('closed_loop_horizon_s', 0)} s, nuPlan-style score 0-100 with a red-light "
+                     f"multiplier). " + t.caption)
+        report.tables.append(t)
     if main["method"].nunique() > 1 and main.groupby("method")["seed"].nunique().min() >= 2:
         vs = "uniform" if "uniform" in set(main["method"]) else None
         report.tables.append(comparisons_table(main, "plan_ade", vs=vs))

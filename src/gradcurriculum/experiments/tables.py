@@ -18,7 +18,10 @@ from gradcurriculum.io import write_text_atomic
 METRIC_LABELS = {
     "plan_ade": "planADE [m]", "plan_fde": "planFDE [m]", "plan_ahe": "planAHE [rad]", "plan_fhe": "planFHE [rad]",
     "pred_ade": "predADE [m]", "pred_fde": "predFDE [m]",
+    "cls_nr": "CLS-NR", "cls_r": "CLS-R", "collision_rate_nr": "collisions NR", "collision_rate_r": "collisions R",
+    "progress_nr": "progress NR", "progress_r": "progress R",
 }
+HIGHER_IS_BETTER = {"cls_nr", "cls_r", "progress_nr", "progress_r"}  # closed-loop scores; all else: lower
 STD_NOTE = "std is the population std (ddof = 0) over seeds, as in the paper"
 
 
@@ -57,11 +60,13 @@ class Table:
                 write_text_atomic(out_dir / f"{self.name}.tex", self.to_latex())]
 
 
-def _best_mask(values: pd.DataFrame) -> pd.DataFrame:
-    return values.eq(values.min(axis=0), axis=1) & values.notna()
+def _best_mask(values: pd.DataFrame, higher: set[str] = frozenset()) -> pd.DataFrame:
+    """True at the best value of each column: the minimum, or the maximum for columns in ``higher``."""
+    best = pd.Series({c: (values[c].max() if c in higher else values[c].min()) for c in values.columns})
+    return values.eq(best, axis=1) & values.notna()
 
 
-def metrics_table(results: pd.DataFrame, metrics: list[str] | None = None) -> Table:
+def metrics_table(results: pd.DataFrame, metrics: list[str] | None = None, name: str = "metrics") -> Table:
     """Mean ± std per method and metric, with the CV of planning ADE."""
     metrics = metrics or [m for m in METRIC_LABELS if m in set(results["metric"])]
     means, cells = {}, {}
@@ -74,9 +79,12 @@ def metrics_table(results: pd.DataFrame, metrics: list[str] | None = None) -> Ta
                 means.setdefault("CV (planADE)", {})[s.method] = np.nan
     frame, values = pd.DataFrame(cells), pd.DataFrame(means)
     n = results.groupby("method")["seed"].nunique()
+    higher = {METRIC_LABELS.get(m, m) for m in metrics if m in HIGHER_IS_BETTER}
+    direction = ("lower is better" if not higher else
+                 f"higher is better for {', '.join(sorted(higher))}, lower for the rest")
     caption = (f"Mean ± std over seeds (n = {n.min()}" + (f"-{n.max()}" if n.max() != n.min() else "")
-               + f"); {STD_NOTE}; CV = std / mean; lower is better, best in bold.")
-    return Table("metrics", caption, frame, _best_mask(values))
+               + f"); {STD_NOTE}; CV = std / mean; {direction}; best in bold.")
+    return Table(name, caption, frame, _best_mask(values, higher))
 
 
 def per_seed_table(results: pd.DataFrame, metric: str = "plan_ade") -> Table:
