@@ -241,5 +241,8 @@ def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finishe
     assert 0 <= r["cls_nr"] <= 100 and 0 <= r["collision_rate_r"] <= 1
     rep = build_report(result.out, tmp_path / "report")
     assert "closed_loop" in {t.name for t in rep.tables}
+    gifs = [p for _, _, p in rep.figures if p.suffix == ".gif"]
+    assert len(gifs) == 2 and all(p.read_bytes()[:6] in (b"GIF89a", b"GIF87a") for p in gifs)
+    assert "data:image/gif;base64," in (tmp_path / "report" / "report.html").read_text()
     # A store of hand-made (non-synthetic) scenarios cannot be re-simulated: no closed-loop metrics there.
     assert "cls_nr" not in set(finished[1].results["metric"])

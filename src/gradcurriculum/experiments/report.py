@@ -144,12 +144,49 @@ def build_report(grid_dir: str | Path, out: str | Path) -> Report:
             figures.quadrant_examples([store.sample(r) for r in rows],
                                       [f"{q}: {sid} ({t})" for (q, sid), t in zip(picks.items(), types, strict=True)]))
 
+    if "cls_nr" in set(results["metric"]):
+        report.figures += closed_loop_animations(results, cfg, grid_dir, fig_dir)
+
     status = grid_status(grid_dir)
     env = environment()
     config_yaml = (grid_dir / "grid.yaml").read_text()
     write_text_atomic(out / "report.md", _markdown(report, status, env, config_yaml, grid_dir))
     write_text_atomic(out / "report.html", _html(report, status, env, config_yaml, grid_dir))
     return report
+
+
+def closed_loop_animations(results: pd.DataFrame, cfg, grid_dir: Path, fig_dir: Path) -> list[tuple[str, str, Path]]:
+    """GIFs of the best and worst closed-loop scenario of the best and worst method (by mean CLS-NR).
+
+    Each method's best seed is re-driven on the grid's closed-loop scenarios (non-reactive agents);
+    the rollouts are deterministic, so these are the scenarios behind the table's numbers.
+    """
+    from gradcurriculum.closedloop import animate_rollout
+    from gradcurriculum.closedloop.metrics import scenario_metrics
+    from gradcurriculum.closedloop.planners import resolve_planner
+    from gradcurriculum.closedloop.scenarios import scenarios_from_store
+    from gradcurriculum.closedloop.simulation import run_closed_loop
+    from gradcurriculum.experiments.grid import run_dir_of
+
+    cls = results[results["metric"] == "cls_nr"]
+    means = cls.groupby("method")["value"].mean().sort_values()
+    scenarios = scenarios_from_store(cfg.data, "val", int(cfg.closed_loop_limit) or None)
+    out = []
+    picks = [(means.index[-1], "best method")] + ([(means.index[0], "worst method")] if len(means) > 1 else [])
+    for method, label in picks:
+        rows = cls[cls["method"] == method]
+        seed = int(rows.loc[rows["value"].idxmax(), "seed"])
+        planner = resolve_planner(run_dir_of(grid_dir, method, seed) / "best.ckpt")
+        rollouts = run_closed_loop(scenarios, planner, "nonreactive", float(cfg.closed_loop_horizon_s),
+                                   int(cfg.closed_loop_replan_every))
+        scores = [scenario_metrics(r)["score"] for r in rollouts]
+        for pick, which in ((int(np.argmax(scores)), "best"), (int(np.argmin(scores)), "worst")):
+            name = f"closed_loop_{method}_{which}"
+            gif = animate_rollout(rollouts[pick], fig_dir / f"{name}.gif")
+            out.append((name, f"Closed loop, {label} {method} (seed {seed}): its {which} scenario "
+                        f"{scenarios[pick].scenario_id} ({scenarios[pick].family}), score {100 * scores[pick]:.0f}. "
+                        "Executed path orange, current plan red, expert log dashed; collisions in red.", gif))
+    return out
 
 
 def _inventory_lines(status: pd.DataFrame) -> str:
@@ -203,8 +240,9 @@ def _html(report: Report, status, env, config_yaml, grid_dir) -> str:
     body.append("<h2>Figures</h2>")
     for name, caption, png in report.figures:
         data = base64.b64encode(png.read_bytes()).decode()
+        mime = "image/gif" if png.suffix == ".gif" else "image/png"
         body.append(f'<figure id="figure-{name}"><img class="figure" alt="{html.escape(caption)}" '
-                    f'src="data:image/png;base64,{data}"><figcaption>{html.escape(caption)}</figcaption></figure>')
+                    f'src="data:{mime};base64,{data}"><figcaption>{html.escape(caption)}</figcaption></figure>')
     body += ["<h2>Run inventory</h2>", status.to_html(index=False, border=0),
              "<h2>Configuration</h2>", f"<pre>{html.escape(config_yaml)}</pre>", "<h2>Environment</h2><ul>"]
     body += [f"<li>{html.escape(k)}: {html.escape(str(v))}</li>" for k, v in env.items()]
