@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import logging
 import os
 import time
 import traceback
@@ -181,7 +180,6 @@ def execute_run(spec: RunSpec) -> RunOutcome:
     t0 = time.time()
     run_dir = Path(spec.run_dir)
     failed = run_dir / "FAILED"
-    logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)  # one progress bar for the grid, not 21 banners
     try:
         torch.set_num_threads(spec.threads)
         store = ScenarioStore(spec.data)

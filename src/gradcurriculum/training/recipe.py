@@ -53,6 +53,9 @@ from gradcurriculum.training.module import EpochRecorder, PlannerModule
 from gradcurriculum.training.weighting import UniformWeighting, Weighting
 
 log = logging.getLogger(__name__)
+# Lightning's start-up banners (GPU/TPU available, tips, "100% of the batches") say nothing about
+# this setup; warnings and errors still show.
+logging.getLogger("lightning.pytorch").setLevel(logging.WARNING)
 
 
 class RunDirError(RuntimeError):
