@@ -29,10 +29,7 @@ from gradcurriculum.scenario.contract import (
     empty_sample,
     validate_sample,
 )
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + math.pi) % (2 * math.pi) - math.pi
+from gradcurriculum.scenario.features import wrap_angle
 
 
 def _polyline(rng: np.random.Generator, points: int) -> np.ndarray:
@@ -44,7 +41,7 @@ def _polyline(rng: np.random.Generator, points: int) -> np.ndarray:
     s = np.arange(points) * step
     heading = heading0 + curvature * s
     xy = start + np.cumsum(np.stack([np.cos(heading), np.sin(heading)], -1) * step, axis=0)
-    return np.concatenate([xy, _wrap(heading)[:, None]], axis=-1)
+    return np.concatenate([xy, wrap_angle(heading)[:, None]], axis=-1)
 
 
 def random_sample(rng: np.random.Generator, partial_polylines: bool = True) -> dict[str, np.ndarray]:
@@ -62,7 +59,7 @@ def random_sample(rng: np.random.Generator, partial_polylines: bool = True) -> d
     yaw = np.cumsum(kappa * speed * DT_S)
     s["ego_future"][:, 0] = np.cumsum(speed * np.cos(yaw) * DT_S)
     s["ego_future"][:, 1] = np.cumsum(speed * np.sin(yaw) * DT_S)
-    s["ego_future"][:, 2] = _wrap(yaw)
+    s["ego_future"][:, 2] = wrap_angle(yaw)
 
     # Neighbours: the first n slots, constant velocity, some observed late or leaving early.
     n = rng.integers(0, NUM_NEIGHBORS + 1)

@@ -46,6 +46,7 @@ import pandas as pd
 from tqdm.auto import tqdm
 
 from gradcurriculum.scenario.contract import DT_S
+from gradcurriculum.scenario.features import wrap_angle
 from gradcurriculum.scenario.store import ScenarioStore
 from gradcurriculum.valuation.scores import ScoreTable, make_table
 
@@ -65,9 +66,6 @@ DIRECTION = "higher = harder (more interaction)"
 _FIELDS = ("ego_past", "ego_future", "neighbors_past", "neighbors_valid", "neighbors_past_valid",
            "neighbors_future", "neighbors_future_valid")
 
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def features_from_arrays(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -104,7 +102,7 @@ def features_from_arrays(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     ttc = np.where(ok, dist / np.where(ok, closing, 1.0), np.inf)  # (M, T) [s]
 
     near = valid & (dist < PROX_RADIUS_M)  # (M, T)
-    dtheta = np.where(near, np.abs(_wrap(fut_th - ego_th)), 0.0)  # (M, T) [rad]
+    dtheta = np.where(near, np.abs(wrap_angle(fut_th - ego_th)), 0.0)  # (M, T) [rad]
 
     displacement2 = ((fut - now[:, None]) ** 2).sum(-1)  # (M, T)
     moving = now_valid & (valid & (displacement2 > ACTIVE_DISPLACEMENT_M**2)).any(-1)  # (M,)
