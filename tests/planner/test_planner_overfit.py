@@ -37,5 +37,7 @@ def test_tiny_model_overfits_16_scenarios():
 
 @pytest.mark.slow
 def test_tiny_model_overfits_16_scenarios_longer():
-    before, after = fit(400)
+    # 800 steps: the plan head starts near the constant-velocity plan, so planADE starts lower
+    # (15.7 m here) than from a random init and the same 5x reduction takes longer (1.9 m measured).
+    before, after = fit(800)
     assert after < 0.2 * before, (before, after)
