@@ -22,6 +22,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from gradcurriculum.config import MECHANISMS
+from gradcurriculum.curriculum.schedule import effective_sample_size
 
 
 @runtime_checkable
@@ -88,7 +89,7 @@ def weight_summary(w: np.ndarray) -> dict[str, float]:
     """
     w = np.asarray(w, dtype=np.float64)
     q = np.quantile(w, [0.05, 0.25, 0.5, 0.75, 0.95])
-    n_eff = float(w.sum() ** 2 / np.square(w).sum())
+    n_eff = effective_sample_size(w)
     return {
         "w_min": float(w.min()), "w_mean": float(w.mean()), "w_max": float(w.max()),
         "w_q05": float(q[0]), "w_q25": float(q[1]), "w_q50": float(q[2]), "w_q75": float(q[3]),
