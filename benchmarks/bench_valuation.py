@@ -32,7 +32,8 @@ from gradcurriculum.planner.testing import random_sample
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.store import ScenarioStore, write_store
 from gradcurriculum.valuation.engines import get_engine, mean_gradient
-from gradcurriculum.valuation.metadata import features_from_arrays
+from gradcurriculum.scenario.sources.synthetic import synthesize_store
+from gradcurriculum.valuation.metadata import interaction_features
 from gradcurriculum.valuation.tracin import batches, planner_objective
 
 PAPER_SCENARIOS = 5148
@@ -104,16 +105,15 @@ def bench_preset(preset: str, store: ScenarioStore, n: int, batch_size: int, rep
     return out
 
 
-def bench_metadata(store: ScenarioStore, total: int, chunk: int = 1024) -> dict:
-    base = {k: np.asarray(v) for k, v in store.arrays.items()}
-    reps = -(-total // len(store))
-    arrays = {k: np.concatenate([v] * reps)[:total] for k, v in base.items()}
-    t = time.perf_counter()
-    for i in range(0, total, chunk):
-        features_from_arrays({k: v[i : i + chunk] for k, v in arrays.items()})
-    dt = time.perf_counter() - t
-    agents = float(base["neighbors_valid"].sum(1).mean())
-    return {"scenarios": total, "seconds": dt, "scn_per_s": total / dt, "mean_valid_agents": agents}
+def bench_metadata(root: Path, n: int, repeats: int) -> dict:
+    """``interaction_features`` end to end on a store of ``n`` simulated scenarios (default mix)."""
+    store = ScenarioStore(synthesize_store(root, train=n, val=0, seed=0, workers=2, progress=False))
+    out = {"scenarios": n, "mean_valid_agents": float(np.asarray(store.arrays["neighbors_valid"]).sum(1).mean())}
+    interaction_features(store, progress=False)  # page cache and allocator warm-up
+    for workers in (1, 2):
+        t, _ = best_of(lambda w=workers: interaction_features(store, workers=w, progress=False), repeats)
+        out[f"workers_{workers}_scn_per_s"] = n / t
+    return out
 
 
 def main() -> None:
@@ -140,7 +140,7 @@ def main() -> None:
             r = bench_preset(preset, store, args.scenarios, args.batch_size, args.repeats, engines)
             result["presets"].append(r)
             print(json.dumps(r), flush=True)
-        result["metadata"] = bench_metadata(store, 2048 if args.quick else 20480)
+        result["metadata"] = bench_metadata(Path(tmp) / "meta", 512 if args.quick else 4096, args.repeats + 1)
     result["machine"]["load_average_after"] = os.getloadavg()
 
     cols = ["preset", "parameters", *[f"{e}_scn_per_s" for e in engines], "jvp_speedup_vs_loop",
@@ -149,8 +149,9 @@ def main() -> None:
     for r in result["presets"]:
         print(" | ".join(f"{r.get(c):.3g}" if isinstance(r.get(c), float) else str(r.get(c)) for c in cols))
     m = result["metadata"]
-    print(f"\nmetadata: {m['scn_per_s']:.0f} scenarios/s ({m['scenarios']} scenarios, "
-          f"{m['mean_valid_agents']:.1f} valid agents each); load average {result['machine']['load_average_before']}")
+    print(f"\nmetadata: {m['workers_1_scn_per_s']:.0f} scenarios/s on 1 thread, {m['workers_2_scn_per_s']:.0f} on 2 "
+          f"({m['scenarios']} simulated scenarios, {m['mean_valid_agents']:.1f} valid agents each; goal >= 10,000/s); "
+          f"load average {result['machine']['load_average_before']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")

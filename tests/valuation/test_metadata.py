@@ -106,15 +106,61 @@ def test_empty_scene_uses_caps(scenes):
     assert all(f[k][0] == 0 for k in ("n_conflict", "t_prox", "dtheta_max", "n_active"))
 
 
+def reference_features(s: dict) -> dict[str, float]:
+    """The six features of one scenario by plain loops over agents and steps, from the definitions."""
+    ego = np.concatenate([s["ego_past"][-1:, :2], s["ego_future"][:, :2]]).astype(np.float64)  # (T + 1, 2)
+    ego_th = s["ego_future"][:, 2].astype(np.float64)
+    out = {"d_min": 100.0, "ttc_min": 10.0, "n_conflict": 0, "t_prox": 0.0, "dtheta_max": 0.0, "n_active": 0}
+    for a in np.flatnonzero(s["neighbors_valid"]):
+        pos = np.concatenate([s["neighbors_past"][a, -1:, :2], s["neighbors_future"][a, :, :2]]).astype(np.float64)
+        ok = np.concatenate([s["neighbors_past_valid"][a, -1:], s["neighbors_future_valid"][a]])  # (T + 1,)
+        for t in range(1, NUM_FUTURE + 1):
+            if not ok[t]:
+                continue
+            r = pos[t] - ego[t]
+            d = math.hypot(*r)
+            out["d_min"] = min(out["d_min"], d)
+            if ok[t - 1]:
+                closing = -(r @ ((pos[t] - pos[t - 1]) - (ego[t] - ego[t - 1])) / 0.1) / max(d, 1e-6)
+                if closing > 0.1:
+                    out["ttc_min"] = min(out["ttc_min"], d / closing)
+            if d < 10.0:
+                out["t_prox"] += 0.1
+                dth = (s["neighbors_future"][a, t - 1, 2] - ego_th[t - 1] + math.pi) % (2 * math.pi) - math.pi
+                out["dtheta_max"] = max(out["dtheta_max"], abs(dth))
+        agent_path = [pos[t] for t in range(2, NUM_FUTURE + 1, 2) if ok[t]]
+        out["n_conflict"] += any(math.dist(p, e) < 2.5 for p in agent_path for e in ego[::2])
+        out["n_active"] += bool(ok[0] and any(ok[t] and math.dist(pos[t], pos[0]) > 1.0
+                                              for t in range(1, NUM_FUTURE + 1)))
+    return out
+
+
+def test_vectorised_features_equal_the_reference_loops():
+    from gradcurriculum.planner.testing import random_sample
+    from gradcurriculum.scenario.sources.synthetic import generate
+
+    # Random scenes (agents everywhere) and simulated ones from every interactive family.
+    rng = np.random.default_rng(7)
+    samples = [random_sample(rng) for _ in range(12)] + [sample for sample, _ in generate(24, seed=5, split="train", progress=False)]
+    f = features_from_arrays(stack(samples))
+    for i, sample in enumerate(samples):
+        ref = reference_features(sample)
+        for k in FEATURES:
+            assert f[k][i] == pytest.approx(ref[k], rel=1e-4, abs=1e-4), (i, k)
+    assert sum(f["n_conflict"]) > 0 and sum(f["n_active"]) > 0  # the sample exercises every branch
+
+
 def test_chunking_does_not_change_features(small_store):
     from gradcurriculum.scenario.store import ScenarioStore
 
     store = ScenarioStore(small_store[0])
     a = interaction_features(store, chunk_rows=3, progress=False)
     b = interaction_features(store, chunk_rows=1024, progress=False)
+    threaded = interaction_features(store, chunk_rows=2, workers=2, progress=False)
     rows = np.array([5, 1, 9])  # a non-contiguous gather as well
     c = interaction_features(store, rows, progress=False)
     pd.testing.assert_frame_equal(a, b)
+    pd.testing.assert_frame_equal(threaded, a)
     pd.testing.assert_frame_equal(c, a.loc[rows])
 
 

@@ -95,6 +95,7 @@ def meta(
     out: Path = OUT,
     composite: str = typer.Option("paper", help="paper (mean of normalised features) | release (fixed weights)."),
     split: str = typer.Option("train", help="Split to score."),
+    workers: int = typer.Option(1, min=1, help="Threads computing chunks of scenarios concurrently."),
     constant: str = CONSTANT,
     progress: bool = PROGRESS,
     csv: bool = CSV,
@@ -102,8 +103,8 @@ def meta(
     """Metadata interaction difficulty: six features, a composite and tiers."""
     from gradcurriculum.valuation.metadata import score_metadata
 
-    _write(_run(score_metadata, data, composite=composite, split=split, constant=constant, progress=progress),
-           out, csv)
+    _write(_run(score_metadata, data, composite=composite, split=split, constant=constant, workers=workers,
+                progress=progress), out, csv)
 
 
 @app.command("loss")

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -71,55 +72,48 @@ _FIELDS = ("ego_past", "ego_future", "neighbors_past", "neighbors_valid", "neigh
 def features_from_arrays(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """The six features (each (R,)) of R scenarios given as the contract's stacked arrays.
 
-    Work is done on the valid agent slots only (gathered into a flat (M, ...) list, then
-    scattered back to (R, N) per-slot values and reduced per scenario).
+    Work is done on the valid agent slots only (gathered into a flat (M, T) list, then
+    scattered back to (R, N) per-slot values and reduced per scenario). x and y live in
+    separate (M, T) planes: numpy's reductions over a trailing axis of length 2 are several
+    times slower than two plain elementwise ops.
     """
     R, N = a["neighbors_valid"].shape
     slot = np.asarray(a["neighbors_valid"], bool)  # (R, N)
     si, ni = np.nonzero(slot)  # (M,) scenario and slot of every valid agent
-    ego_now = a["ego_past"][:, -1, :2].astype(np.float32)  # (R, 2)
     ego_fut = np.asarray(a["ego_future"], np.float32)  # (R, T, 3)
-    ego_full = np.concatenate([ego_now[:, None], ego_fut[..., :2]], axis=1)  # (R, T + 1, 2), t = 0 first
-    v_ego_all = np.diff(ego_full, axis=1) / DT_S  # (R, T, 2) [m/s]
+    ego_now = np.asarray(a["ego_past"][:, -1, :2], np.float32)  # (R, 2)
+    ex_full = np.concatenate([ego_now[:, :1], ego_fut[..., 0]], axis=1)  # (R, T + 1) x, t = 0 first
+    ey_full = np.concatenate([ego_now[:, 1:], ego_fut[..., 1]], axis=1)  # (R, T + 1) y
+    ex, ey, eth = ex_full[si, 1:], ey_full[si, 1:], ego_fut[si, :, 2]  # (M, T) the ego at the agents' steps
 
-    fut_all = np.asarray(a["neighbors_future"][si, ni], np.float32)  # (M, T, 3)
-    fut, fut_th = fut_all[..., :2], fut_all[..., 2]  # (M, T, 2), (M, T)
+    fut = np.asarray(a["neighbors_future"][si, ni], np.float32)  # (M, T, 3)
+    ax, ay, ath = (np.ascontiguousarray(fut[..., c]) for c in range(3))  # 3 x (M, T)
     valid = np.asarray(a["neighbors_future_valid"][si, ni], bool)  # (M, T)
     now = np.asarray(a["neighbors_past"][si, ni, -1, :2], np.float32)  # (M, 2)
     now_valid = np.asarray(a["neighbors_past_valid"][si, ni, -1], bool)  # (M,)
-    ego = ego_full[si, 1:]  # (M, T, 2) the ego at the same steps
-    ego_th = ego_fut[si, :, 2]  # (M, T)
 
-    rel = fut - ego  # (M, T, 2)
-    dist = np.sqrt((rel * rel).sum(-1))  # (M, T) [m]
+    rx, ry = ax - ex, ay - ey  # (M, T) [m] agent relative to the ego
+    dist = np.sqrt(rx * rx + ry * ry)  # (M, T) [m]
 
-    # Velocities by backward differences, the present position counting as step 0.
-    prev = np.concatenate([now[:, None], fut[:, :-1]], axis=1)  # (M, T, 2)
+    # Relative velocity by backward differences (the present position counts as step 0):
+    # v_rel(t) = (r(t) - r(t - 0.1 s)) / 0.1 s, with r(0) = agent now - ego now.
+    r0x, r0y = now[:, :1] - ego_now[si, :1], now[:, 1:] - ego_now[si, 1:]  # (M, 1)
+    vrx = np.diff(rx, axis=1, prepend=r0x) / DT_S  # (M, T) [m/s]
+    vry = np.diff(ry, axis=1, prepend=r0y) / DT_S
     prev_valid = np.concatenate([now_valid[:, None], valid[:, :-1]], axis=1)  # (M, T)
-    v_rel = (fut - prev) / DT_S - v_ego_all[si]  # (M, T, 2)
-    closing = -(rel * v_rel).sum(-1) / np.maximum(dist, 1e-6)  # (M, T) [m/s], > 0 approaching
+    closing = -(rx * vrx + ry * vry) / np.maximum(dist, 1e-6)  # (M, T) [m/s], > 0 approaching
     ok = valid & prev_valid & (closing > CLOSING_MIN_MPS)
     ttc = np.where(ok, dist / np.where(ok, closing, 1.0), np.inf)  # (M, T) [s]
 
     near = valid & (dist < PROX_RADIUS_M)  # (M, T)
-    dtheta = np.where(near, np.abs(wrap_angle(fut_th - ego_th)), 0.0)  # (M, T) [rad]
+    near_m, near_t = np.nonzero(near)  # few entries: wrap only the headings that count
+    dtheta = np.zeros(len(si), np.float64)  # (M,) [rad]
+    np.maximum.at(dtheta, near_m, np.abs(wrap_angle(ath[near_m, near_t] - eth[near_m, near_t])))
 
-    displacement2 = ((fut - now[:, None]) ** 2).sum(-1)  # (M, T)
-    moving = now_valid & (valid & (displacement2 > ACTIVE_DISPLACEMENT_M**2)).any(-1)  # (M,)
+    moved = (ax - now[:, :1]) ** 2 + (ay - now[:, 1:]) ** 2 > ACTIVE_DISPLACEMENT_M**2  # (M, T)
+    moving = now_valid & (valid & moved).any(-1)  # (M,)
 
-    conflict = np.zeros(len(si), bool)
-    s = CONFLICT_STRIDE
-    ego_path = ego_full[:, ::s]  # (R, P, 2): t = 0, 0.2, ..., 8.0 s
-    ag_path, ag_path_valid = fut[:, s - 1 :: s], valid[:, s - 1 :: s]  # (M, Q, 2), (M, Q): t = 0.2, ..., 8.0 s
-    # Exact prefilter: only agents whose path's bounding box, grown by the radius, meets the ego path's box.
-    big = np.float32(1e9)
-    lo = np.where(ag_path_valid[..., None], ag_path, big).min(1)  # (M, 2)
-    hi = np.where(ag_path_valid[..., None], ag_path, -big).max(1)  # (M, 2)
-    e_lo, e_hi = ego_path.min(1)[si], ego_path.max(1)[si]  # (M, 2)
-    cand = np.flatnonzero(((lo - CONFLICT_RADIUS_M <= e_hi) & (hi + CONFLICT_RADIUS_M >= e_lo)).all(-1))
-    if len(cand):
-        d2 = ((ag_path[cand, :, None, :] - ego_path[si[cand], None, :, :]) ** 2).sum(-1)  # (C, Q, P)
-        conflict[cand] = ((d2.min(-1) < CONFLICT_RADIUS_M**2) & ag_path_valid[cand]).any(-1)
+    conflict = _path_conflicts(ex_full, ey_full, ax, ay, valid, si)
 
     def per_scenario(agent_values: np.ndarray, fill: float, reduce) -> np.ndarray:
         grid = np.full((R, N), fill, np.float64)  # (R, N) one value per slot
@@ -133,24 +127,58 @@ def features_from_arrays(a: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         "ttc_min": ttc_min,
         "n_conflict": per_scenario(conflict, 0.0, np.sum),
         "t_prox": per_scenario(near.sum(-1) * DT_S, 0.0, np.sum),
-        "dtheta_max": per_scenario(dtheta.max(-1, initial=0.0), 0.0, np.max),
+        "dtheta_max": per_scenario(dtheta, 0.0, np.max),
         "n_active": per_scenario(moving, 0.0, np.sum),
     }
 
 
-def interaction_features(store: ScenarioStore, rows: np.ndarray | None = None, chunk_rows: int = 1024,
-                         progress: bool = True) -> pd.DataFrame:
-    """The six features of ``rows`` (all rows if None), one column each, index = store row."""
+def _path_conflicts(ex_full: np.ndarray, ey_full: np.ndarray, ax: np.ndarray, ay: np.ndarray, valid: np.ndarray,
+                    si: np.ndarray, block_points: int = 65536) -> np.ndarray:
+    """(M,) bool: agent m's path comes within CONFLICT_RADIUS_M of its scenario's ego path.
+
+    ex_full, ey_full (R, T + 1) ego positions from t = 0; ax, ay, valid (M, T) agent futures.
+    Paths are sampled every CONFLICT_STRIDE steps. Exact prefilter: only agent points inside
+    the ego path's bounding box grown by the radius can be near an ego point, so only those
+    (K points) are compared with every ego point, in blocks of ``block_points`` ((K, P) floats).
+    """
+    s, r = CONFLICT_STRIDE, np.float32(CONFLICT_RADIUS_M)
+    epx, epy = ex_full[:, ::s], ey_full[:, ::s]  # (R, P): t = 0, 0.2, ..., 8.0 s
+    qx, qy, qv = ax[:, s - 1 :: s], ay[:, s - 1 :: s], valid[:, s - 1 :: s]  # (M, Q): t = 0.2, ..., 8.0 s
+    inside = (qv & (qx >= (epx.min(1) - r)[si, None]) & (qx <= (epx.max(1) + r)[si, None])
+              & (qy >= (epy.min(1) - r)[si, None]) & (qy <= (epy.max(1) + r)[si, None]))  # (M, Q)
+    km, kq = np.nonzero(inside)  # (K,) candidate points
+    hit = np.zeros(len(km), bool)
+    for i in range(0, len(km), block_points):
+        m, q = km[i : i + block_points], kq[i : i + block_points]
+        e = si[m]
+        dx = qx[m, q][:, None] - epx[e]  # (k, P)
+        dy = qy[m, q][:, None] - epy[e]
+        hit[i : i + block_points] = (dx * dx + dy * dy < r * r).any(1)
+    return np.bincount(km[hit], minlength=len(si)) > 0
+
+
+def interaction_features(store: ScenarioStore, rows: np.ndarray | None = None, chunk_rows: int = 256,
+                         workers: int = 1, progress: bool = True) -> pd.DataFrame:
+    """The six features of ``rows`` (all rows if None), one column each, index = store row.
+
+    Chunks of ``chunk_rows`` keep every (M, T) temporary in cache (256 rows: about twice the
+    throughput of 2048); ``workers`` threads compute chunks concurrently (numpy releases the
+    GIL), in order.
+    """
     rows = np.arange(len(store)) if rows is None else np.asarray(rows, dtype=np.int64)
-    parts = []
-    bar = tqdm(total=len(rows), desc="metadata", unit="scn", disable=not progress, leave=False)
-    for i in range(0, len(rows), chunk_rows):
+
+    def chunk(i: int) -> pd.DataFrame:
         r = rows[i : i + chunk_rows]
-        contiguous = len(r) > 0 and r[-1] - r[0] == len(r) - 1 and bool(np.all(np.diff(r) == 1))
+        contiguous = r[-1] - r[0] == len(r) - 1 and bool(np.all(np.diff(r) == 1))
         arrays = {k: (store.arrays[k][r[0] : r[-1] + 1] if contiguous else store.arrays[k][r]) for k in _FIELDS}
-        parts.append(pd.DataFrame(features_from_arrays(arrays), index=r))
-        bar.update(len(r))
-    bar.close()
+        return pd.DataFrame(features_from_arrays(arrays), index=r)
+
+    parts = []
+    with ThreadPoolExecutor(max(1, workers)) as pool, \
+            tqdm(total=len(rows), desc="metadata", unit="scn", disable=not progress, leave=False) as bar:
+        for part in pool.map(chunk, range(0, len(rows), chunk_rows)):
+            parts.append(part)
+            bar.update(len(part))
     if not parts:
         return pd.DataFrame(columns=list(FEATURES), dtype=np.float64)
     return pd.concat(parts)
@@ -191,7 +219,8 @@ def tiers(scores: np.ndarray, percentiles=TIER_PERCENTILES) -> np.ndarray:
 
 
 def score_metadata(store: ScenarioStore | str | Path, composite: str = "paper", split: str | None = "train",
-                   constant: str = "error", chunk_rows: int = 1024, progress: bool = True) -> ScoreTable:
+                   constant: str = "error", chunk_rows: int = 256, workers: int = 1,
+                   progress: bool = True) -> ScoreTable:
     """Interaction-difficulty score table of one split (or all rows with ``split=None``)."""
     t0 = time.perf_counter()
     store = store if isinstance(store, ScenarioStore) else ScenarioStore(store)
@@ -200,7 +229,7 @@ def score_metadata(store: ScenarioStore | str | Path, composite: str = "paper", 
     rows = store.rows(split)
     if len(rows) == 0:
         raise ValueError(f"store {store.root} has no {split!r} scenarios")
-    f = interaction_features(store, rows, chunk_rows, progress)
+    f = interaction_features(store, rows, chunk_rows, workers, progress)
     score = COMPOSITES[composite](f)
     extra = {k: f[k].to_numpy() for k in FEATURES}
     extra["tier"] = tiers(score)
