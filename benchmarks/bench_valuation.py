@@ -8,7 +8,9 @@ g_val over the validation split, then the scores of the same training scenarios 
 engine, and the time of a plain forward+backward (batch-mean loss) over the same batches.
 Everything runs in eval mode under ``forward_ad_safe()`` (oneDNN off), as scoring does. The
 engines' scores are compared with the loop's (max relative error). Goals: jvp >= 5x the loop
-(aim 8x); jvp <= 1.5x the forward+backward; metadata >= 10,000 scenarios/s. Prints a table,
+(aim 8x); jvp <= 1.5x the forward+backward; metadata >= 10,000 scenarios/s. The column
+``speedup_ceiling_loop_over_forward`` is the loop's time over one batched forward pass: no exact
+engine can beat the loop by more, since each runs at least that forward pass. Prints a table,
 writes benchmarks/results/valuation.json (with the machine's load average: the 2 cores are
 shared, so timings are noisy; each number is the best of ``--repeats``).
 """
@@ -101,6 +103,10 @@ def bench_preset(preset: str, store: ScenarioStore, n: int, batch_size: int, rep
             if e != "loop":
                 out[f"{e}_speedup_vs_loop"] = out["loop_s"] / out[f"{e}_s"]
     out["jvp_over_forward_backward"] = out["jvp_s"] / out["forward_backward_s"]
+    # Every exact engine runs at least the batched forward pass, so loop / forward caps the
+    # speed-up over the loop that any of them can reach on this machine.
+    if "loop_s" in out:
+        out["speedup_ceiling_loop_over_forward"] = out["loop_s"] / out["forward_s"]
     out["jvp_minutes_for_5148"] = PAPER_SCENARIOS / out["jvp_scn_per_s"] / 60
     return out
 
@@ -123,7 +129,7 @@ def main() -> None:
     p.add_argument("--engines", default="loop,jvp,vmap")
     p.add_argument("--scenarios", type=int, default=32, help="training scenarios scored per preset")
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--repeats", type=int, default=3, help="each time is the best of this many runs")
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args()
@@ -144,7 +150,8 @@ def main() -> None:
     result["machine"]["load_average_after"] = os.getloadavg()
 
     cols = ["preset", "parameters", *[f"{e}_scn_per_s" for e in engines], "jvp_speedup_vs_loop",
-            "vmap_speedup_vs_loop", "jvp_over_forward_backward", "jvp_max_rel_err_vs_loop", "jvp_minutes_for_5148"]
+            "vmap_speedup_vs_loop", "speedup_ceiling_loop_over_forward", "jvp_over_forward_backward",
+            "jvp_max_rel_err_vs_loop", "jvp_minutes_for_5148"]
     print("\n" + " | ".join(cols))
     for r in result["presets"]:
         print(" | ".join(f"{r.get(c):.3g}" if isinstance(r.get(c), float) else str(r.get(c)) for c in cols))

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from gradcurriculum.planner.config import PlannerConfig
@@ -102,7 +103,9 @@ class PolylineEncoder(nn.Module):
         W = self.segment_points
         S = P // W
         points = torch.where(valid[..., None], points, 0.0)  # padding is zero whatever the store holds
-        h = self.drop(self.point_mlp(points) + self.position)  # (B, E, P, d)
+        # The last layer's bias joins the position encoding: one pass over (B, E, P, d) less.
+        hidden, last = self.point_mlp[:-1](points), self.point_mlp[-1]
+        h = self.drop(F.linear(hidden, last.weight) + (self.position + last.bias))  # (B, E, P, d)
         h = h.view(B, E, S, W, -1).max(dim=3).values  # (B, E, S, d)
         token_valid = valid.view(B, E, S, W).all(dim=-1)  # (B, E, S)
         return h.reshape(B, E * S, -1), token_valid.reshape(B, E * S)

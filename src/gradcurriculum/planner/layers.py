@@ -51,12 +51,14 @@ class MultiHeadAttention(nn.Module):
         k = k.view(B, Lk, H, hd).transpose(1, 2)  # (B, H, Lk, hd)
         v = v.view(B, Lk, H, hd).transpose(1, 2)  # (B, H, Lk, hd)
 
-        logits = q @ k.transpose(-2, -1)  # (B, H, Lq, Lk)
         if key_valid.dim() == 2:
             key_valid = key_valid[:, None, None, :]  # (B, 1, 1, Lk)
         else:
             key_valid = key_valid[:, None, :, :]  # (B, 1, Lq, Lk)
-        logits = logits.masked_fill(~key_valid, float("-inf"))
+        # An additive 0 / -inf mask: one pass over the logits instead of masked_fill's copy and
+        # fill, and a constant, so forward-mode AD passes the logits' tangent through untouched.
+        mask = torch.where(key_valid, 0.0, float("-inf")).to(q.dtype)  # (B, 1, 1 or Lq, Lk)
+        logits = q @ k.transpose(-2, -1) + mask  # (B, H, Lq, Lk)
         attn = F.dropout(logits.softmax(dim=-1), self.dropout, self.training)  # (B, H, Lq, Lk)
         out = (attn @ v).transpose(1, 2).reshape(B, Lq, d)  # (B, Lq, d)
         return self.out_proj(out)
