@@ -7,9 +7,15 @@ the same engines score the planner and any small ``nn.Module`` (the captum cross
 
 Engines (``ENGINES``), all returning the same numbers (float64 (B,)):
 
-- ``jvp``  one forward-mode pass per batch: the directional derivative of the loss vector with ``v`` as
-  the parameter tangent gives ``d/de l_i(theta + e v) = g_i . v`` for every i at once, at about
-  the cost of one forward+backward, without any per-example gradient (DESIGN.md).
+- ``jvp``  one forward-mode pass per batch: the directional derivative of the loss vector with
+  ``v`` as the parameter tangent, ``d/de l_i(theta + e v) = g_i . v``, for every i at once,
+  without any per-example gradient (DESIGN.md). Measured on a 2-core CPU (benchmarks/
+  bench_valuation.py): 1.1-1.3x one forward+backward of the batch, 1.5-2.2x faster than the
+  loop. It cannot be much faster there: it costs about three forward passes (each matmul's
+  tangent is two more matmuls), and the loop is only 4-6x one batched forward pass on a CPU,
+  where a single scenario already keeps the cores busy. On a GPU a single-scenario pass is
+  mostly kernel-launch overhead, so the loop is relatively far slower there (DESIGN.md
+  reports 5.5-6.7x for a similar model; not measured in this repository).
 - ``vmap`` per-example gradients with ``vmap(grad)`` (B x parameters floats): for small models.
   vmap cannot batch the fused LSTM kernel, so the model's ``nn.LSTM``s run as explicit cell
   math while it scores (``explicit_lstms``).
