@@ -143,10 +143,24 @@ def test_run_dir_layout_checkpoints_and_lr(finished_run):
         ckpt = torch.load(run / "checkpoints" / f"epoch={epoch:02d}.ckpt", weights_only=True)
         meta = ckpt["gradcurriculum"]
         assert meta["epoch"] == epoch and meta["lr"] == pytest.approx(lr) and meta["preset"] == "tiny"
+        # only the newest keeps the optimizer state a resume needs; the others are slimmed
+        assert ("optimizer_states" in ckpt) == (epoch == 3), epoch
+        assert planner_state_dict(ckpt).keys() == build_model("tiny").state_dict().keys()
+    assert "optimizer_states" not in torch.load(run / "best.ckpt", weights_only=True)
     best = torch.load(run / "best.ckpt", weights_only=True)["gradcurriculum"]
     assert best["epoch"] == result.best_epoch == min(lines, key=lambda r: r["val_loss"])["epoch"]
     model, meta = load_planner(run / "best.ckpt", preset="tiny")
     assert not model.training and meta["planner_config"]["d_model"] == 32
+
+
+def test_a_run_whose_newest_checkpoint_is_lost_starts_over(make_cfg, tmp_path, caplog):
+    first = train(make_cfg(out=tmp_path / "run"))
+    assert len(first.history) == 2
+    (first.run_dir / "DONE").unlink()
+    (first.run_dir / "checkpoints" / "epoch=02.ckpt").unlink()  # epoch 1 is left, weights only
+    again = train(make_cfg(out=tmp_path / "run"))
+    assert again.resumed_from is None and history(again) == history(first)
+    assert "weights only" in caplog.text
 
 
 def test_done_run_is_not_recomputed(finished_run):

@@ -1,7 +1,11 @@
 """Checkpoint files: what they hold, how to find the newest, how to load a planner back.
 
-A checkpoint is Lightning's full training state (model, optimizer, LR scheduler, loops)
-plus a ``"gradcurriculum"`` entry of plain types::
+The newest epoch checkpoint of a run is Lightning's full training state (model, optimizer, LR
+scheduler, loops), the one a killed run resumes from; once the next epoch's is written it is
+slimmed to weights only (``TRAINING_STATE`` dropped: with Adam two thirds of the file, 80 of
+120 MB for the paper planner), as is ``best.ckpt``: TracInCP, evaluation and scoring read
+only the weights and the metadata. Every checkpoint has a ``"gradcurriculum"`` entry of
+plain types::
 
     {"format": "gradcurriculum-checkpoint", "version": 1, "epoch": 3, "lr": 1e-4,
      "preset": "cpu", "planner_config": {...}, "train_config": {...}, "data_hash": "...",
@@ -66,6 +70,29 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     if "state_dict" not in ckpt:
         raise CheckpointError(f"{path}: checkpoint has no state_dict")
     return ckpt
+
+
+TRAINING_STATE = ("optimizer_states", "lr_schedulers", "loops", "callbacks")  # only a resume reads these
+
+
+def is_resumable(ckpt: dict[str, Any]) -> bool:
+    """Whether the checkpoint carries the training state a resume needs (not slimmed)."""
+    return "optimizer_states" in ckpt
+
+
+def has_training_state(path: Path) -> bool:
+    """``is_resumable`` of a checkpoint file, reading its keys only (memory-mapped, tensors untouched)."""
+    return is_resumable(torch.load(path, map_location="cpu", weights_only=True, mmap=True))
+
+
+def write_weights_only(src: Path, dst: Path) -> None:
+    """``dst`` = checkpoint ``src`` without ``TRAINING_STATE``, written atomically (``dst`` may be ``src``)."""
+    ckpt = read_checkpoint(src)
+    for key in TRAINING_STATE:
+        ckpt.pop(key, None)
+    tmp = dst.with_name(f".{dst.name}.tmp")
+    torch.save(ckpt, tmp)
+    atomic_replace(tmp, dst)
 
 
 def planner_state_dict(ckpt: dict[str, Any]) -> dict[str, torch.Tensor]:

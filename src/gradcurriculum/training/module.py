@@ -19,7 +19,6 @@ import bisect
 import dataclasses
 import json
 import math
-import shutil
 import time
 from pathlib import Path
 
@@ -39,6 +38,9 @@ from gradcurriculum.training.checkpoint import (
     META_KEY,
     atomic_replace,
     epoch_checkpoint_name,
+    has_training_state,
+    list_epoch_checkpoints,
+    write_weights_only,
 )
 from gradcurriculum.training.data import EpochSampler, EpochWeights, eval_loader, torch_seed, train_loader
 from gradcurriculum.training.evaluate import MetricSums
@@ -243,7 +245,9 @@ class EpochRecorder(L.Callback):
         if trainer.is_global_zero:
             atomic_replace(tmp, final)
             if improved:
-                best_tmp = self.run_dir / ".best.ckpt.tmp"
-                shutil.copyfile(final, best_tmp)
-                atomic_replace(best_tmp, self.run_dir / "best.ckpt")
+                write_weights_only(final, self.run_dir / "best.ckpt")
+            # Only the newest checkpoint is resumed from: the older ones keep their weights.
+            for epoch, path in list_epoch_checkpoints(self.ckpt_dir):
+                if epoch < module.epoch and has_training_state(path):
+                    write_weights_only(path, path)
         trainer.strategy.barrier("epoch checkpoint")

@@ -2,8 +2,9 @@
 
     RUN_DIR/config.yaml              the resolved TrainConfig (a resume must match it)
     RUN_DIR/metrics.jsonl            one JSON line per epoch (see EpochRecorder)
-    RUN_DIR/checkpoints/epoch=EE.ckpt  every epoch, all kept, each with its learning rate
-    RUN_DIR/best.ckpt                lowest validation loss
+    RUN_DIR/checkpoints/epoch=EE.ckpt  every epoch, all kept, each with its learning rate;
+                                     the newest with the full training state, older ones weights only
+    RUN_DIR/best.ckpt                lowest validation loss (weights only)
     RUN_DIR/tensorboard/             TensorBoard event files
     RUN_DIR/DONE                     written last (JSON summary); a run with DONE is never recomputed
 
@@ -44,6 +45,7 @@ from gradcurriculum.training.checkpoint import (
     META_KEY,
     CheckpointError,
     check_preset_matches,
+    is_resumable,
     list_epoch_checkpoints,
     read_checkpoint,
 )
@@ -222,10 +224,14 @@ def _prepare_run_dir(run_dir: Path, cfg: TrainConfig, data_hash: str, planner_co
     resume = None
     for epoch, path in reversed(list_epoch_checkpoints(run_dir / "checkpoints")):
         try:
-            meta = read_checkpoint(path)[META_KEY]
+            ckpt = read_checkpoint(path)
         except CheckpointError as e:  # writes are atomic, so only outside damage gets here
             log.warning("skipping unusable checkpoint: %s", e)
             continue
+        if not is_resumable(ckpt):  # only outside damage to the newest leaves a slimmed one newest
+            log.warning("%s holds weights only (older epochs are slimmed); the run starts over", path)
+            break
+        meta = ckpt[META_KEY]
         check_preset_matches(meta, cfg.preset, planner_config, str(path))
         if meta.get("data_hash") != data_hash:
             raise RunDirError(
