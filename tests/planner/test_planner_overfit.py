@@ -31,7 +31,9 @@ def fit(steps: int) -> tuple[float, float]:
 
 
 def test_tiny_model_overfits_16_scenarios():
-    before, after = fit(60)
+    # 120 steps, not fewer: planADE does not fall monotonically (at 60 steps it can sit in a
+    # transient bump whose height depends on floating-point rounding), by 100 it is well down.
+    before, after = fit(120)
     assert after < 0.5 * before, (before, after)
 
 

@@ -72,18 +72,15 @@ class FutureEncoder(nn.Module):
         # which folds reversing motion into (-pi/2, pi/2)).
         heading = torch.atan2(step[..., 1], step[..., 0])[..., None]  # (B, A, M, T, 1) [rad]
         features = torch.cat([xy, heading, step / DT_S], dim=-1)  # (B, A, M, T, 5) x, y, heading, vx, vy
-        hidden, last = self.mlp[:-1](features), self.mlp[-1]  # (B, A, M, T, Hf) Hf = future_hidden
-        # max over t of (W h_t + b) is W h_t* + b at each channel's winning step t*. The winners
-        # come from detached values, so no gradient or tangent ever touches the (B, A, M, T, d)
-        # pre-activation: backward and forward-mode AD work on (B, A, M, d, Hf) gathered rows,
-        # not on T = 80 steps of d channels (the same numbers, a fraction of the work).
-        B, A, M, T, Hf = hidden.shape
-        with torch.no_grad():  # (.indices of max is several times faster than argmax here)
-            winner = F.linear(hidden.detach(), last.weight.detach()).max(dim=-2).indices  # (B, A, M, d) step
-            rows = winner + torch.arange(B * A * M, device=winner.device).view(B, A, M, 1) * T  # (B, A, M, d)
-        chosen = hidden.reshape(B * A * M * T, Hf).index_select(0, rows.flatten())  # (B * A * M * d, Hf)
-        chosen = chosen.view(B, A, M, -1, Hf)  # (B, A, M, d, Hf) row h_t* for every output channel
-        return (chosen * last.weight).sum(-1) + last.bias  # (B, A, M, d)
+        # max_t(W h_t + b) = max_t(W h_t) + b exactly (adding a constant is monotone in floating
+        # point too): the bias is added to (B, A, M, d) instead of the T = 80 times larger tensor.
+        # (Evaluating the layer only at each channel's winning step was tried: it helps forward-mode
+        # AD at the cpu preset's widths but is slower at the paper's, where the gathered rows are
+        # as large as the pre-activation.)
+        hidden, last = self.mlp[:-1](features), self.mlp[-1]  # (B, A, M, T, future_hidden)
+        # max(), not amax(): amax is faster forward, but its tie-splitting derivative is several
+        # times slower backward and in forward-mode AD.
+        return F.linear(hidden, last.weight).max(dim=-2).values + last.bias  # (B, A, M, d)
 
 
 class InitialDecoder(nn.Module):
