@@ -139,9 +139,10 @@ def test_vectorised_features_equal_the_reference_loops():
     from gradcurriculum.planner.testing import random_sample
     from gradcurriculum.scenario.sources.synthetic import generate
 
-    # Random scenes (agents everywhere) and simulated ones from every interactive family.
+    # Random scenes (agents everywhere) and simulated ones (the default family mix).
     rng = np.random.default_rng(7)
-    samples = [random_sample(rng) for _ in range(12)] + [sample for sample, _ in generate(24, seed=5, split="train", progress=False)]
+    simulated = [sample for sample, _ in generate(24, seed=5, split="train", progress=False)]
+    samples = [random_sample(rng) for _ in range(12)] + simulated
     f = features_from_arrays(stack(samples))
     for i, sample in enumerate(samples):
         ref = reference_features(sample)
