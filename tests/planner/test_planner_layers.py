@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 import torch.autograd.forward_ad as fwAD
 from torch import nn
@@ -42,9 +43,10 @@ def plain_future_encoding(enc: FutureEncoder, xy: torch.Tensor, origin: torch.Te
     return mlp(features).max(dim=-2).values
 
 
-def test_future_encoder_equals_mlp_then_max_in_value_gradient_and_tangent():
+@pytest.mark.parametrize("future_hidden", [16, 48])  # winning-step rows (16 < 80 / 2) | plain max (48)
+def test_future_encoder_equals_mlp_then_max_in_value_gradient_and_tangent(future_hidden):
     torch.manual_seed(0)
-    enc = FutureEncoder(get_preset("tiny"))
+    enc = FutureEncoder(get_preset("tiny", future_hidden=future_hidden))
     xy, origin = torch.randn(2, 3, 4, 80, 2) * 20, torch.randn(2, 3, 2) * 5
     out, ref = enc(xy, origin), plain_future_encoding(enc, xy, origin)
     torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)

@@ -9,6 +9,7 @@ per query, (B, A * M, L).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -51,6 +52,28 @@ class GaussianHead(nn.Module):
         return out + offset[:, :, None, None, :], self.score(content).squeeze(-1)
 
 
+def max_over_steps(hidden: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
+    """``layer(hidden).max(dim=-2).values`` for hidden (..., T, h) -> (..., d), the same numbers, cheaper.
+
+    The bias is added after the max (exact: adding a constant is monotone in floating point
+    too), to (..., d) instead of the T times larger (..., T, d). When h < T / 2 (the cpu and
+    tiny presets) the layer is also evaluated only at each channel's winning step t*, found
+    on detached values: backward and forward-mode AD then work on (..., d, h) gathered rows
+    instead of the (..., T, d) pre-activation (TracIn's jvp about 15 % faster at the cpu
+    preset). At h >= T / 2 (paper: h = 64, T = 80) the gathered rows are as large as the
+    pre-activation and the plain max is faster.
+    """
+    *lead, T, h = hidden.shape
+    if 2 * h >= T:
+        return F.linear(hidden, layer.weight).max(dim=-2).values + layer.bias
+    G = math.prod(lead)
+    with torch.no_grad():
+        winner = F.linear(hidden.detach(), layer.weight.detach()).max(dim=-2).indices  # (..., d) step index
+        rows = winner.reshape(G, -1) + torch.arange(G, device=winner.device)[:, None] * T  # (G, d)
+    chosen = hidden.reshape(G * T, h).index_select(0, rows.flatten()).view(*lead, -1, h)  # (..., d, h)
+    return (chosen * layer.weight).sum(-1) + layer.bias  # (..., d)
+
+
 class FutureEncoder(nn.Module):
     """Encodes a level's mode trajectories as tokens: per-step (x, y, heading, vx, vy) -> MLP -> max over time.
 
@@ -72,15 +95,8 @@ class FutureEncoder(nn.Module):
         # which folds reversing motion into (-pi/2, pi/2)).
         heading = torch.atan2(step[..., 1], step[..., 0])[..., None]  # (B, A, M, T, 1) [rad]
         features = torch.cat([xy, heading, step / DT_S], dim=-1)  # (B, A, M, T, 5) x, y, heading, vx, vy
-        # max_t(W h_t + b) = max_t(W h_t) + b exactly (adding a constant is monotone in floating
-        # point too): the bias is added to (B, A, M, d) instead of the T = 80 times larger tensor.
-        # (Evaluating the layer only at each channel's winning step was tried: it helps forward-mode
-        # AD at the cpu preset's widths but is slower at the paper's, where the gathered rows are
-        # as large as the pre-activation.)
-        hidden, last = self.mlp[:-1](features), self.mlp[-1]  # (B, A, M, T, future_hidden)
-        # max(), not amax(): amax is faster forward, but its tie-splitting derivative is several
-        # times slower backward and in forward-mode AD.
-        return F.linear(hidden, last.weight).max(dim=-2).values + last.bias  # (B, A, M, d)
+        hidden = self.mlp[:-1](features)  # (B, A, M, T, future_hidden)
+        return max_over_steps(hidden, self.mlp[-1])  # (B, A, M, d)
 
 
 class InitialDecoder(nn.Module):
