@@ -10,7 +10,7 @@ Engines (``ENGINES``), all returning the same numbers (float64 (B,)):
 - ``jvp``  one forward-mode pass per batch: the directional derivative of the loss vector with
   ``v`` as the parameter tangent, ``d/de l_i(theta + e v) = g_i . v``, for every i at once,
   without any per-example gradient (DESIGN.md). Measured on a 2-core CPU (benchmarks/
-  bench_valuation.py): 1.0-1.35x one forward+backward of the batch, 1.2-2.6x faster than the
+  bench_valuation.py): 1.1-1.4x one forward+backward of the batch, 1.4-1.9x faster than the
   loop. It cannot be much faster there: it costs about three forward passes (each matmul's
   tangent is two more matmuls), and the loop is only 4-6x one batched forward pass on a CPU,
   where a single scenario already keeps the cores busy. On a GPU a single-scenario pass is
