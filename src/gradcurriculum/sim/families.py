@@ -328,6 +328,23 @@ def _four_way(rng):
     return maps.four_way(_width(rng), int(rng.integers(1, 3)), maps.JUNCTION_SKEWS[int(rng.integers(2))])
 
 
+def _cruising_ego(rng, limits: tuple[float, float], speed_share: tuple[float, float],
+                  s_range: tuple[float, float]) -> tuple[RoadNetwork, Cast, int, float, float]:
+    """A plain road, its speed limit drawn in ``limits`` [m/s], and the expert ego on a random
+    forward route at ``s`` in ``s_range`` [m], cruising at a ``speed_share`` of the limit.
+
+    Returns (net, cast, route, speed [m/s], s [m]); the draws are in a fixed order, so a
+    family built on it stays reproducible for a seed.
+    """
+    net = _road(rng)
+    cast = Cast(net, rng, _limit(rng, *limits))
+    r = net.info["fwd"][int(rng.integers(len(net.info["fwd"])))]
+    v = cast.speed_limit * rng.uniform(*speed_share)
+    s = float(rng.uniform(*s_range))
+    _ego(cast, rng, r, s, v)
+    return net, cast, r, v, s
+
+
 def _ego_before_stop(net, route: int, dist_at_present: float, v: float) -> float:
     """Rear-axle s at T_START so that the ego is ``dist_at_present`` before the stop line at t = 0."""
     r = net.routes[route]
@@ -340,13 +357,7 @@ def _ego_before_stop(net, route: int, dist_at_present: float, v: float) -> float
 @register("following_lane_with_lead")
 def following_lane_with_lead(rng):
     """Cruising on a straight or curved road behind a lead vehicle."""
-    net = _road(rng)
-    cast = Cast(net, rng, _limit(rng, 11.2, 20.1))
-    lane = int(rng.integers(len(net.info["fwd"])))
-    r = net.info["fwd"][lane]
-    v = cast.speed_limit * rng.uniform(0.6, 0.95)
-    s = float(rng.uniform(40.0, 90.0))
-    _ego(cast, rng, r, s, v)
+    net, cast, r, v, s = _cruising_ego(rng, (11.2, 20.1), (0.6, 0.95), (40.0, 90.0))
     lead = cast.vehicle(r, s + EGO_FRONT + v * rng.uniform(1.2, 2.5) + 8.0, v=v * rng.uniform(0.9, 1.05),
                         kind=cast.sample_vehicle_kind(allow_truck=False), check=False)
     cast.fill(r, s + 60.0 + v * 2.5, net.route_length[r] - 20, float(rng.uniform(20, 50)))
@@ -357,13 +368,7 @@ def following_lane_with_lead(rng):
 @register("following_lane_without_lead")
 def following_lane_without_lead(rng):
     """Cruising with a free lane ahead (no vehicle within ~100 m in the ego lane)."""
-    net = _road(rng)
-    cast = Cast(net, rng, _limit(rng, 11.2, 20.1))
-    lane = int(rng.integers(len(net.info["fwd"])))
-    r = net.info["fwd"][lane]
-    v = cast.speed_limit * rng.uniform(0.7, 1.0)
-    s = float(rng.uniform(40.0, 90.0))
-    _ego(cast, rng, r, s, v)
+    net, cast, r, v, s = _cruising_ego(rng, (11.2, 20.1), (0.7, 1.0), (40.0, 90.0))
     cast.fill(r, 5.0, s - 30.0, float(rng.uniform(20, 50)), mobil=False)
     _road_traffic(cast, rng, s, skip=(r,), mobil=False, spawn_rate=0.08)
     return ScenarioSpec("following_lane_without_lead", net, cast, pose=_pose(rng))
@@ -372,12 +377,7 @@ def following_lane_without_lead(rng):
 @register("behind_long_vehicle")
 def behind_long_vehicle(rng):
     """Following a truck at close range."""
-    net = _road(rng)
-    cast = Cast(net, rng, _limit(rng, 11.2, 17.9))
-    r = net.info["fwd"][int(rng.integers(len(net.info["fwd"])))]
-    v = cast.speed_limit * rng.uniform(0.55, 0.85)
-    s = float(rng.uniform(40.0, 80.0))
-    _ego(cast, rng, r, s, v)
+    net, cast, r, v, s = _cruising_ego(rng, (11.2, 17.9), (0.55, 0.85), (40.0, 80.0))
     truck = cast.vehicle(r, s + EGO_FRONT + 5.0 + v * rng.uniform(1.0, 1.8) + 2.0, v=v, kind="truck",
                          v_des=v * rng.uniform(1.0, 1.1), mobil=False, check=False)
     _road_traffic(cast, rng, s, skip=(r,), mobil=True)
@@ -645,12 +645,7 @@ def merge_into_dense_traffic(rng):
 @register("lead_hard_braking", interactive=True)
 def lead_hard_braking(rng):
     """The lead vehicle brakes hard (4-6.5 m/s^2); the ego brakes to keep clear."""
-    net = _road(rng)
-    cast = Cast(net, rng, _limit(rng, 13.4, 20.1))
-    r = net.info["fwd"][int(rng.integers(len(net.info["fwd"])))]
-    v = cast.speed_limit * rng.uniform(0.65, 0.9)
-    s = float(rng.uniform(40.0, 80.0))
-    _ego(cast, rng, r, s, v)
+    net, cast, r, v, s = _cruising_ego(rng, (13.4, 20.1), (0.65, 0.9), (40.0, 80.0))
     lead = cast.vehicle(r, s + EGO_FRONT + v * rng.uniform(1.4, 2.2) + 8.0, v=v,
                         kind=cast.sample_vehicle_kind(allow_truck=False), v_des=v * 1.02, mobil=False,
                         brake_t=float(rng.uniform(-0.5, 2.0)), brake_dur=float(rng.uniform(1.5, 3.5)),
