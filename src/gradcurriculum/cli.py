@@ -205,14 +205,18 @@ def evaluate_cmd(
     split: str = typer.Option("val", "--split", help="Split to evaluate (train, val, test)."),
     preset: str = typer.Option(None, "--preset", help="Refuse a checkpoint of another planner preset."),
     batch_size: int = typer.Option(32, "--batch-size", help="Scenarios per forward pass."),
+    baselines: bool = typer.Option(True, "--baselines/--no-baselines",
+                                   help="Also score the reference planners (ridge fitted on the train split)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
 ) -> None:
-    """Dataset-level loss and open-loop metrics (planning per scenario, prediction per valid neighbour)."""
+    """Dataset-level loss and open-loop metrics (planning per scenario, prediction per valid neighbour),
+    beside constant velocity, constant acceleration and a ridge regression."""
     from gradcurriculum.scenario.store import StoreError
     from gradcurriculum.training import CheckpointError, evaluate
+    from gradcurriculum.training.evaluate import comparison_table
 
     try:
-        result = evaluate(ckpt, data, split=split, batch_size=batch_size, preset=preset)
+        result = evaluate(ckpt, data, split=split, batch_size=batch_size, preset=preset, baselines=baselines)
     except (CheckpointError, StoreError) as e:
         _fail(str(e))
     if as_json:
@@ -223,6 +227,9 @@ def evaluate_cmd(
     for k, v in result.items():
         if isinstance(v, float):
             typer.echo(f"  {k:<18} {v:.4f}")
+    if baselines:
+        typer.echo("\nagainst the baselines (same split, same metric code):")
+        typer.echo(comparison_table(result))
 # --- end training ---
 
 
@@ -371,6 +378,11 @@ def _print_grid_result(result) -> None:
     if len(result.results):
         table = result.results.pivot_table(index="method", columns="metric", values="value", aggfunc="mean")
         typer.echo("\nmean over seeds (best-validation-loss epoch):\n" + table.round(3).to_string())
+    if len(result.baselines):
+        table = result.baselines.pivot_table(index="baseline", columns="metric", values="value", aggfunc="first")
+        typer.echo("\nreference planners (baselines, not methods):\n" + table.round(3).to_string())
+    if result.baselines_error:
+        typer.secho(f"baselines failed: {result.baselines_error}", fg=typer.colors.RED, err=True)
 
 
 @experiment_app.command("status")
@@ -449,14 +461,16 @@ def demo(
 # --- closed loop ---
 @app.command("evaluate-closed-loop")
 def evaluate_closed_loop_cmd(
-    ckpt: Path = typer.Option(None, "--ckpt", help="Planner checkpoint (not needed for reference planners)."),
+    ckpt: Path = typer.Option(None, "--ckpt", help="Planner checkpoint (not needed for reference planners; "
+                              "for --planner ridge an optional ridge .npz, e.g. a grid's baselines/ridge.npz)."),
     data: Path = typer.Option(..., "--data", help="A synthetic store (the scenarios are re-simulated)."),
     split: str = typer.Option("val", help="Split to evaluate."),
     agents: str = typer.Option("nonreactive", help="nonreactive (log replay) or reactive (IDM / yielding agents)."),
     horizon: float = typer.Option(15.0, "--horizon", help="Simulated seconds per scenario."),
     limit: int = typer.Option(None, "--limit", help="Only the first N scenarios of the split."),
     workers: int = typer.Option(1, "--workers", help="Processes."),
-    planner: str = typer.Option("gameformer", "--planner", help="gameformer | expert | constant-velocity."),
+    planner: str = typer.Option("gameformer", "--planner", help="gameformer | expert | constant-velocity | "
+                                "constant-acceleration | ridge (without --ckpt: fitted on the store's train split)."),
     replan_every: int = typer.Option(1, "--replan-every", help="Re-plan every N 0.1-s steps (1: every step)."),
     rows_out: Path = typer.Option(None, "--rows", help="Write the per-scenario rows here (.parquet or .csv)."),
     as_json: bool = typer.Option(False, "--json", help="Print the aggregate as JSON."),

@@ -22,7 +22,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 MECHANISMS = ("loss", "sampling")
-LR_SCHEDULES = ("step", "multistep", "constant")
+LR_SCHEDULES = ("step", "multistep", "constant", "cosine")
 PRECISIONS = ("32-true", "bf16-mixed", "16-mixed")
 
 
@@ -48,9 +48,13 @@ class TrainConfig:
     lr: float = 1e-4  # AdamW learning rate at epoch 1
     weight_decay: float = 1e-4  # AdamW (decoupled) weight decay
     lr_schedule: str = "step"  # step: x lr_gamma every lr_step_epochs | multistep: x lr_gamma at lr_milestones
+    #   | cosine: per optimizer step, linear warm-up then cosine decay to min_lr_ratio x lr
     lr_step_epochs: int = 5
     lr_milestones: list[int] = field(default_factory=lambda: [10, 12, 14, 16, 18])  # epochs completed
     lr_gamma: float = 0.5
+    warmup_steps: int = 0  # cosine: optimizer steps of linear warm-up from 0 to lr
+    min_lr_ratio: float = 0.0  # cosine: the final lr as a fraction of lr
+    plan_loss_weight: float = 1.0  # multiplies the planning terms of the training loss (paper: 1)
     grad_clip: float = 5.0  # gradient-norm clip (0 = off)
     # --- per-scenario weights
     weighting: str = "loss"  # loss: w_i multiplies scenario i's loss | sampling: draw scenarios ~ w
@@ -161,6 +165,9 @@ def validate_config(cfg: TrainConfig) -> None:
         ("lr", cfg.lr > 0, f"must be > 0, got {cfg.lr}"),
         ("weight_decay", cfg.weight_decay >= 0, f"must be >= 0, got {cfg.weight_decay}"),
         ("lr_step_epochs", cfg.lr_step_epochs >= 1, f"must be >= 1, got {cfg.lr_step_epochs}"),
+        ("warmup_steps", cfg.warmup_steps >= 0, f"must be >= 0, got {cfg.warmup_steps}"),
+        ("min_lr_ratio", 0 <= cfg.min_lr_ratio <= 1, f"must be in [0, 1], got {cfg.min_lr_ratio}"),
+        ("plan_loss_weight", cfg.plan_loss_weight > 0, f"must be > 0, got {cfg.plan_loss_weight}"),
         ("grad_clip", cfg.grad_clip >= 0, f"must be >= 0, got {cfg.grad_clip}"),
         ("num_workers", cfg.num_workers >= 0, f"must be >= 0, got {cfg.num_workers}"),
         ("max_nonfinite_steps", cfg.max_nonfinite_steps >= 0, f"must be >= 0, got {cfg.max_nonfinite_steps}"),

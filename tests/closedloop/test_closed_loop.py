@@ -206,3 +206,29 @@ def test_cli_and_animation(store, tmp_path):
     ro, _ = _one(slow_lead_spec, ConstantVelocityPlanner(), horizon=10.0)
     path = animate_rollout(ro, tmp_path / "crash.gif", every=10)
     assert path.exists() and path.stat().st_size > 1000
+
+
+def test_baseline_planners_from_the_cli(store, tmp_path):
+    """constant-acceleration by name; ridge from a saved model (--ckpt) or fitted on the store's train split."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from gradcurriculum.cli import app
+    from gradcurriculum.planner.baselines import fit_ridge
+    from gradcurriculum.planner.testing import random_batch
+
+    base = ["evaluate-closed-loop", "--data", str(store), "--limit", "1", "--horizon", "1", "--json"]
+    out = CliRunner().invoke(app, [*base, "--planner", "constant-acceleration"])
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.output)["planner"] == "constant-acceleration"
+    out = CliRunner().invoke(app, [*base, "--planner", "ridge"])  # this store has 2 training scenarios
+    assert out.exit_code == 2 and "train" in out.output and "needs at least 10" in out.output
+    batch = random_batch(12, seed=5)
+    fit_ridge({k: v.numpy() for k, v in batch.items() if k != "index"}).save(tmp_path / "ridge.npz")
+    out = CliRunner().invoke(app, [*base, "--planner", "ridge", "--ckpt", str(tmp_path / "ridge.npz")])
+    assert out.exit_code == 0, out.output
+    assert json.loads(out.output)["planner"] == "ridge"
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    out = CliRunner().invoke(app, [*base, "--planner", "ridge", "--ckpt", str(tmp_path / "bad.npz")])
+    assert out.exit_code == 2 and "bad.npz: unreadable ridge baseline file" in out.output

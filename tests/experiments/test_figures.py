@@ -65,3 +65,44 @@ def test_quadrant_picks_one_per_quadrant(tmp_path):
     fig = figures.quadrant_examples(samples, list(picks))
     assert len(fig.axes) == 4
     figures.save(fig, tmp_path / "quadrants")
+
+
+BASELINES = pd.DataFrame([{"baseline": "constant_velocity", "metric": "plan_ade", "value": 5.5},
+                          {"baseline": "ridge", "metric": "plan_ade", "value": 1.2},
+                          {"baseline": "ridge", "metric": "plan_fde", "value": 1.1}])
+
+
+def _dashed(ax) -> dict[str, tuple]:
+    """{label: (xdata, ydata)} of the dashed baseline lines of one axes."""
+    return {ln.get_label(): (tuple(ln.get_xdata()), tuple(ln.get_ydata())) for ln in ax.get_lines()
+            if ln.get_linestyle() == "--" and ln.get_label().startswith("baseline: ")}
+
+
+def test_bar_draws_each_baseline_as_a_labelled_dashed_line(results, tmp_path):
+    fig = figures.bar_with_seeds(results, baselines=BASELINES)
+    ax = fig.axes[0]
+    lines = _dashed(ax)
+    assert set(lines) == {"baseline: constant velocity", "baseline: ridge"}
+    assert lines["baseline: constant velocity"][1] == (5.5, 5.5)
+    assert ax.get_ylim()[1] >= 5.5, "the y range reaches the highest baseline"
+    assert {t.get_text() for t in ax.get_legend().get_texts()} == set(lines)
+    assert _is_png_and_pdf(figures.save(fig, tmp_path / "bar"))
+    assert not _dashed(figures.bar_with_seeds(results).axes[0])
+
+
+def test_dots_draw_a_vertical_baseline_line_only_where_the_baseline_has_the_metric(results, tmp_path):
+    fig = figures.dot_whisker(results, baselines=BASELINES)
+    ade, fde = (_dashed(ax) for ax in fig.axes[:2])
+    assert ade["baseline: constant velocity"][0] == (5.5, 5.5) and ade["baseline: ridge"][0] == (1.2, 1.2)
+    assert set(fde) == {"baseline: ridge"} and fde["baseline: ridge"][0] == (1.1, 1.1)
+    assert _is_png_and_pdf(figures.save(fig, tmp_path / "dots"))
+
+
+def test_curves_draw_the_baselines(results, tmp_path):
+    curves = pd.DataFrame([{"method": m, "seed": s, "epoch": e, "metric": "plan_ade", "value": 3.0 / e}
+                           for m in ("uniform", "tracin", "metadata") for s in SEEDS for e in range(1, 4)])
+    fig = figures.validation_curves(curves, results, baselines=BASELINES)
+    lines = _dashed(fig.axes[0])
+    assert lines["baseline: ridge"][1] == (1.2, 1.2)
+    assert "baseline: ridge" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    figures.save(fig, tmp_path / "curves")

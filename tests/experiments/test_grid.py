@@ -82,13 +82,64 @@ def test_tracin_directions_are_mirrored(finished):
 def test_rerun_is_idempotent_and_fast(finished):
     cfg, result = finished
     ckpt = run_dir_of(result.out, "hybrid", 2) / "best.ckpt"
-    before = ckpt.stat().st_mtime_ns
+    kept = [ckpt, result.out / "baselines" / "metrics.json", result.out / "baselines" / "ridge.npz"]
+    before = [p.stat().st_mtime_ns for p in kept]
     t0 = time.time()
     again = run_grid(cfg)
     assert {o.status for o in again.outcomes} == {"skipped"}
-    assert ckpt.stat().st_mtime_ns == before
+    assert [p.stat().st_mtime_ns for p in kept] == before, "runs and baselines are reused, not recomputed"
     assert time.time() - t0 < 30
     pd.testing.assert_frame_equal(again.results, result.results)
+    pd.testing.assert_frame_equal(again.baselines, result.baselines)
+
+
+def _hand_cv_plan_ade(store_dir) -> float:
+    """planADE of constant velocity over the val split, from the store's arrays (x = vx t, y = vy t)."""
+    from gradcurriculum.scenario.store import ScenarioStore
+
+    s = ScenarioStore(store_dir)
+    val = s.gather(s.rows("val"))
+    t = 0.1 * np.arange(1, 81)
+    v = val["ego_past"][:, -1, 3:5].astype(np.float64)
+    return float(np.hypot(v[:, None, 0] * t - val["ego_future"][..., 0],
+                          v[:, None, 1] * t - val["ego_future"][..., 1]).mean())
+
+
+def test_baselines_are_written_once_per_store_and_are_not_methods(finished, store):
+    from gradcurriculum.scenario.store import ScenarioStore
+
+    _, result = finished
+    b = pd.read_parquet(result.out / "baselines.parquet")
+    assert list(b.columns) == ["baseline", "metric", "value"]
+    assert set(b["baseline"]) == {"constant_velocity", "constant_acceleration", "ridge"}
+    assert set(b["metric"]) == {"plan_ade", "plan_fde", "plan_ahe", "plan_fhe", "pred_ade", "pred_fde",
+                                "pred_ade_top", "pred_fde_top"}
+    doc = json.loads((result.out / "baselines" / "metrics.json").read_text())
+    assert doc["content_hash"] == ScenarioStore(store).content_hash
+    assert doc["info"]["ridge"]["num_train"] == 20 and doc["closed_loop"] is None  # a hand-made store: no sim
+    value = b.set_index(["baseline", "metric"])["value"]
+    assert value["constant_velocity", "plan_ade"] == pytest.approx(_hand_cv_plan_ade(store), abs=1e-5)
+    assert value["ridge", "pred_ade"] == pytest.approx(doc["metrics"]["ridge"]["pred_ade_release"])
+    results = pd.read_parquet(result.out / "results.parquet")
+    assert set(results["method"]) == set(METHODS), "baselines never enter the results (nor the statistics)"
+
+
+def test_baselines_of_another_store_are_recomputed(store, tmp_path):
+    from gradcurriculum.experiments.grid import grid_baselines
+
+    cfg = grid_cfg(store, tmp_path / "g")
+    first = grid_baselines(cfg)
+    record, ridge = tmp_path / "g" / "baselines" / "metrics.json", tmp_path / "g" / "baselines" / "ridge.npz"
+    stamps = record.stat().st_mtime_ns, ridge.stat().st_mtime_ns
+    pd.testing.assert_frame_equal(grid_baselines(cfg), first)
+    assert (record.stat().st_mtime_ns, ridge.stat().st_mtime_ns) == stamps, "same store: reused"
+    doc = json.loads(record.read_text())
+    doc["content_hash"], doc["metrics"]["constant_velocity"]["plan_ade"] = "another store", 123.0
+    record.write_text(json.dumps(doc))
+    again = grid_baselines(cfg)
+    assert json.loads(record.read_text())["content_hash"] != "another store"
+    assert ridge.stat().st_mtime_ns != stamps[1], "the ridge is refitted too"
+    pd.testing.assert_frame_equal(again, first)
 
 
 def test_status_cli(finished):
@@ -156,8 +207,48 @@ def test_report_tables_figures_and_files(report):
         assert (report.out / "tables" / f"{t}.tex").read_text().count("\\toprule") == 1
     md = (report.out / "report.md").read_text()
     assert "## Run inventory" in md and f"{len(METHODS) * 2} done" in md and "torch" in md
+    table = (report.out / "tables" / "metrics.md").read_text()
+    for name in ("constant velocity", "constant acceleration", "ridge"):
+        row = next(ln for ln in table.splitlines() if ln.startswith(f"| baseline: {name} "))
+        assert "**" not in row and "±" not in row
+        assert f"| baseline: {name} " in md
+    assert "reference planners (not methods)" in table and "not in the paired statistics" in table
+    assert "baseline" not in (report.out / "tables" / "per_seed_plan_ade.md").read_text()
+    assert "baseline" not in (report.out / "tables" / "comparisons_plan_ade.md").read_text()
+    assert '<tr class="reference">' in (report.out / "report.html").read_text()
+    assert "Dashed grey lines: the reference planners" in md
     corr = (report.out / "tables" / "score_correlations.md").read_text()
     assert "tracin" in corr and "metadata" in corr and "loss" in corr
+
+
+def test_failed_baselines_are_recorded_and_leave_no_stale_table(store, tmp_path):
+    from gradcurriculum.experiments.grid import baselines_or_failure
+
+    cfg = grid_cfg(store, tmp_path / "g")
+    table, error = baselines_or_failure(cfg)
+    assert error is None and len(table) and (tmp_path / "g" / "baselines.parquet").exists()
+    no_val = write_store(tmp_path / "no_val", make_items(12, seed=1))
+    table, error = baselines_or_failure(grid_cfg(no_val, tmp_path / "g"))
+    assert table.empty and "no scenarios in split 'val'" in error
+    assert "no scenarios in split 'val'" in (tmp_path / "g" / "baselines" / "FAILED").read_text()
+    assert not (tmp_path / "g" / "baselines.parquet").exists(), "the other store's table is gone"
+
+
+def test_report_of_an_old_grid_without_baselines(finished, tmp_path):
+    import shutil
+
+    from gradcurriculum.experiments.report import build_report
+
+    _, result = finished
+    old = tmp_path / "old"
+    old.mkdir()
+    for name in ("results.parquet", "curves.parquet", "grid.yaml"):
+        shutil.copy(result.out / name, old / name)
+    rep = build_report(old, tmp_path / "report")
+    assert "metrics" in {t.name for t in rep.tables}
+    assert {"plan_ade_bar", "metrics_dots", "val_curves"} <= {name for name, _, _ in rep.figures}
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "baseline" not in md and "reference planners" not in md
 
 
 def test_report_html_in_a_real_browser(report):
@@ -228,6 +319,7 @@ def test_grid_killed_mid_way_resumes(store, tmp_path):
 
 
 def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finished):
+    from gradcurriculum.closedloop import evaluate_closed_loop
     from gradcurriculum.experiments.report import build_report
     from gradcurriculum.scenario.sources.synthetic import synthesize_store
 
@@ -239,8 +331,20 @@ def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finishe
     r = result.results.set_index("metric")["value"]
     assert {"cls_nr", "cls_r", "collision_rate_nr", "collision_rate_r", "progress_nr", "progress_r"} <= set(r.index)
     assert 0 <= r["cls_nr"] <= 100 and 0 <= r["collision_rate_r"] <= 1
+    b = result.baselines.set_index(["baseline", "metric"])["value"]
+    closed = ["cls_nr", "cls_r", "collision_rate_nr", "collision_rate_r", "progress_nr", "progress_r"]
+    for name in ("constant_velocity", "constant_acceleration", "ridge"):
+        assert all(np.isfinite(b[name, m]) for m in closed), name
+    cv = evaluate_closed_loop(None, data, planner="constant-velocity", agents="reactive", horizon_s=2.0, limit=2,
+                              progress=False, replan_every=cfg.closed_loop_replan_every).aggregate
+    assert b["constant_velocity", "cls_r"] == pytest.approx(cv["cls_r"]), "the grid's closed-loop settings"
+    doc = json.loads((result.out / "baselines" / "metrics.json").read_text())
+    assert doc["closed_loop"] == {"split": "val", "limit": 2, "horizon_s": 2.0, "replan_every": 2}
+    assert set(result.results["method"]) == {"uniform"}
     rep = build_report(result.out, tmp_path / "report")
     assert "closed_loop" in {t.name for t in rep.tables}
+    closed_md = (tmp_path / "report" / "tables" / "closed_loop.md").read_text()
+    assert "| baseline: constant acceleration " in closed_md and "| baseline: ridge " in closed_md
     gifs = [p for _, _, p in rep.figures if p.suffix == ".gif"]
     assert len(gifs) == 2 and all(p.read_bytes()[:6] in (b"GIF89a", b"GIF87a") for p in gifs)
     assert "data:image/gif;base64," in (tmp_path / "report" / "report.html").read_text()

@@ -56,3 +56,39 @@ def test_correlation_table():
     assert "-0.014 (p=0.31)" in md and "5148 training scenarios" in t.caption
     assert t.frame.loc["metadata", "tracin"] == t.frame.loc["tracin", "metadata"]
     assert t.frame.loc["loss", "metadata"] == ""
+
+
+@pytest.fixture
+def baselines():
+    # constant velocity far worse than every method; the ridge better than every method on planADE
+    return pd.DataFrame([{"baseline": "constant_velocity", "metric": "plan_ade", "value": 5.569},
+                         {"baseline": "constant_velocity", "metric": "plan_fde", "value": 15.956},
+                         {"baseline": "ridge", "metric": "plan_ade", "value": 0.5},
+                         {"baseline": "ridge", "metric": "cls_nr", "value": 40.0}])
+
+
+def test_baselines_are_reference_rows_never_bold(results, baselines):
+    t = metrics_table(results, baselines=baselines)
+    assert list(t.frame.index[-2:]) == ["baseline: constant velocity", "baseline: ridge"]
+    assert t.reference_rows == 2
+    assert t.frame.loc["baseline: constant velocity", "planADE [m]"] == "5.569"
+    assert t.frame.loc["baseline: ridge", "planFDE [m]"] == "" and t.frame.loc["baseline: ridge", "CV (planADE)"] == ""
+    assert not t.bold.loc[["baseline: constant velocity", "baseline: ridge"]].to_numpy().any()
+    assert t.bold.loc["tracin", "planADE [m]"], "the best method stays bold although the ridge is lower"
+    md = t.to_markdown()
+    lines = md.splitlines()
+    sep = next(i for i, ln in enumerate(lines) if "reference planners (not methods)" in ln)
+    assert lines[sep + 1].startswith("| baseline: constant velocity") and "**" not in lines[sep + 1]
+    assert lines[sep - 1].startswith("| metadata"), "the separator comes after the last method"
+    assert "reference planners, not methods" in t.caption and "constant velocity = present velocity held" in t.caption
+    tex = t.to_latex()
+    rule = tex.index("\\midrule", tex.index("metadata &"))  # the second rule: after the methods
+    assert tex.count("\\midrule") == 2 and rule < tex.index("baseline: constant velocity")
+
+
+def test_tables_without_baselines_are_unchanged(results, baselines):
+    plain = metrics_table(results)
+    assert plain.reference_rows == 0 and "baseline" not in plain.to_markdown()
+    assert metrics_table(results, baselines=baselines.iloc[:0]).to_markdown() == plain.to_markdown()
+    only_closed = metrics_table(results, baselines=baselines[baselines.metric == "cls_nr"])
+    assert only_closed.reference_rows == 0, "a baseline without any of the table's metrics gets no row"

@@ -70,7 +70,7 @@ def test_future_encoder_equals_mlp_then_max_in_value_gradient_and_tangent(future
 def test_polyline_encoder_equals_point_mlp_plus_position_then_max():
     torch.manual_seed(0)
     cfg = get_preset("tiny")
-    enc = PolylineEncoder(3, 20, cfg).eval()
+    enc = PolylineEncoder(("x", "y", "heading"), 20, cfg).eval()
     points, valid = torch.randn(2, 4, 20, 3), torch.rand(2, 4, 20) > 0.2
     tokens, token_valid = enc(points, valid)
     h = enc.point_mlp(torch.where(valid[..., None], points, 0.0)) + enc.position  # (2, 4, 20, d)

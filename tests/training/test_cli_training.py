@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import pytest
 from typer.testing import CliRunner
 
 from gradcurriculum.cli import app
@@ -41,6 +42,7 @@ def test_train_evaluate_and_errors(store_dir, tmp_path):
     assert abs(res["plan_ade"] - metrics["val_plan_ade"]) < 1e-6
     r = runner.invoke(app, ["evaluate", "--ckpt", str(out / "best.ckpt"), "--data", str(store_dir), "--split", "train"])
     assert r.exit_code == 0 and "12 scenarios" in r.output
+    check_baselines_beside_the_checkpoint(out / "best.ckpt", store_dir, res, tmp_path)
 
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes((out / "best.ckpt").read_bytes()[:1000])
@@ -58,3 +60,39 @@ def test_train_evaluate_and_errors(store_dir, tmp_path):
     (tmp_path / "file").write_text("")
     r = runner.invoke(app, [*args[:7], "--out", str(tmp_path / "file" / "x"), "progress_bar=false"])
     assert r.exit_code == 2 and "cannot write" in r.output
+
+
+def check_baselines_beside_the_checkpoint(ckpt, store_dir, res, tmp_path):
+    """`evaluate` scores the baselines on the same split: JSON and an aligned table with each one's doc."""
+    import numpy as np
+
+    from gradcurriculum.scenario.store import ScenarioStore, write_store
+    from scenes import make_items
+
+    assert set(res["baselines"]) == {"constant_velocity", "constant_acceleration", "ridge"}
+    val = ScenarioStore(store_dir).gather(ScenarioStore(store_dir).rows("val"))
+    t = 0.1 * np.arange(1, 81)
+    v = val["ego_past"][:, -1, 3:5].astype(np.float64)  # (B, 2) present velocity
+    cv_ade = np.hypot(v[:, None, 0] * t - val["ego_future"][..., 0], v[:, None, 1] * t - val["ego_future"][..., 1])
+    assert res["baselines"]["constant_velocity"]["plan_ade"] == pytest.approx(cv_ade.mean(), abs=1e-5)
+    assert res["baselines_info"]["ridge"]["num_train"] == 12
+    r = runner.invoke(app, ["evaluate", "--ckpt", str(ckpt), "--data", str(store_dir)])
+    assert r.exit_code == 0, r.output
+    lines = r.output.splitlines()
+    head = next(i for i, ln in enumerate(lines) if "planADE [m]" in ln)
+    assert all(c in lines[head] for c in ("planFDE [m]", "predADE (release) [m]", "predADE top [m]"))
+    rows = {ln.split()[0]: ln for ln in lines[head + 1 : head + 5]}
+    assert list(rows) == ["checkpoint", "constant_velocity", "constant_acceleration", "ridge"]
+    assert f"{res['plan_ade']:.3f}" in rows["checkpoint"]
+    assert f"{res['baselines']['constant_velocity']['plan_ade']:.3f}" in rows["constant_velocity"]
+    assert "present velocity held for 8 s" in rows["constant_velocity"] and "lambda by 5-fold CV" in rows["ridge"]
+    assert len({ln.index(f"{m['plan_ade']:.3f}") + len(f"{m['plan_ade']:.3f}")
+                for ln, m in zip(rows.values(), [res, *res["baselines"].values()])}) == 1, "right-aligned column"
+
+    val_only = write_store(tmp_path / "val_only", make_items(4, seed=2, split="val"))
+    r = runner.invoke(app, ["evaluate", "--ckpt", str(ckpt), "--data", str(val_only)])
+    assert r.exit_code == 0, r.output
+    assert "ridge" in r.output and "skipped: split 'train'" in r.output and "has 0 scenarios" in r.output
+    assert "constant_acceleration" in r.output
+    r = runner.invoke(app, ["evaluate", "--ckpt", str(ckpt), "--data", str(val_only), "--no-baselines", "--json"])
+    assert r.exit_code == 0 and "baselines" not in json.loads(r.output)

@@ -7,7 +7,8 @@
 - ``scenarios``: restart a stored synthetic scenario from its simulator spec;
 - ``simulation``: the 10 Hz loop (features -> planner -> tracker -> agents);
 - ``controller``: kinematic bicycle with actuator limits and an LQR path tracker;
-- ``planners``: the ``Planner`` Protocol, GameFormer, expert log replay, constant velocity;
+- ``planners``: the ``Planner`` Protocol, GameFormer, expert log replay, and the baselines
+  (constant velocity, constant acceleration, ridge; ``planner.baselines``);
 - ``metrics``: nuPlan's closed-loop metrics and score (formulas in its docstring);
 - ``evaluate``: the public entry point, in parallel processes;
 - ``animation``: a GIF (or PNG frames) of one rollout.
@@ -16,19 +17,22 @@
 from gradcurriculum.closedloop.evaluate import ClosedLoopResult, evaluate_closed_loop, evaluate_scenarios
 from gradcurriculum.closedloop.planners import (
     ClosedLoopError,
+    ConstantAccelerationPlanner,
     ConstantVelocityPlanner,
     ExpertReplayPlanner,
     GameFormerPlanner,
     PlanContext,
     Planner,
+    RidgePlanner,
+    baseline_planners,
 )
 from gradcurriculum.closedloop.scenarios import ClosedLoopScenario, scenarios_from_specs, scenarios_from_store
 from gradcurriculum.closedloop.simulation import ClosedLoopRollout, ClosedLoopWorld, run_closed_loop
 
 __all__ = ["ClosedLoopError", "ClosedLoopResult", "ClosedLoopRollout", "ClosedLoopScenario", "ClosedLoopWorld",
-           "ConstantVelocityPlanner", "ExpertReplayPlanner", "GameFormerPlanner", "PlanContext", "Planner",
-           "animate_rollout", "evaluate_closed_loop", "evaluate_scenarios", "run_closed_loop",
-           "scenarios_from_specs", "scenarios_from_store"]
+           "ConstantAccelerationPlanner", "ConstantVelocityPlanner", "ExpertReplayPlanner", "GameFormerPlanner",
+           "PlanContext", "Planner", "RidgePlanner", "animate_rollout", "baseline_planners", "evaluate_closed_loop",
+           "evaluate_scenarios", "run_closed_loop", "scenarios_from_specs", "scenarios_from_store"]
 
 
 def animate_rollout(rollout, out_path, **kwargs):

@@ -82,12 +82,15 @@ def evaluate_closed_loop(ckpt_or_planner, data_dir: str | Path, split: str = "va
                          planner: str | None = None, replan_every: int = 1) -> ClosedLoopResult:
     """Closed-loop evaluation of a checkpoint (path), a GameFormer network or a ``Planner`` on a store.
 
-    ``planner="expert"`` / ``"constant-velocity"`` evaluate a reference planner instead (the
-    checkpoint argument may then be None). Raises ``ClosedLoopError`` for a store that cannot
-    be re-simulated (imported from real data) or a planner whose features do not match the
-    simulator's, ``CheckpointError`` / ``StoreError`` for unreadable inputs.
+    ``planner="expert"`` / ``"constant-velocity"`` / ``"constant-acceleration"`` evaluate a
+    reference planner instead (the checkpoint argument may then be None); ``planner="ridge"``
+    the ridge baseline, from a ``RidgeModel`` or a ridge ``.npz`` path in the checkpoint
+    argument, or fitted on the store's ``train`` split when that is None. Raises
+    ``ClosedLoopError`` for a store that cannot be re-simulated (imported from real data) or a
+    planner whose features do not match the simulator's, ``CheckpointError`` / ``StoreError``
+    for unreadable inputs.
     """
-    pl = resolve_planner(ckpt_or_planner, planner)
+    pl = resolve_planner(ckpt_or_planner, planner, data=data_dir)
     scenarios = scenarios_from_store(data_dir, split, limit)
     if isinstance(pl, GameFormerPlanner):
         from gradcurriculum.scenario.store import ScenarioStore

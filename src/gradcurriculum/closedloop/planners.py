@@ -1,4 +1,4 @@
-"""Planners the closed loop can drive: a small Protocol and three implementations.
+"""Planners the closed loop can drive: a small Protocol, GameFormer and the reference planners.
 
 A planner maps a ``ScenarioBatch`` of B scenarios (the contract's features, built by
 ``scenario.features.extract_features`` from the simulated state) to B trajectories
@@ -16,8 +16,15 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
+from gradcurriculum.planner.baselines import (
+    RidgeFitError,
+    RidgeModel,
+    constant_acceleration_plan,
+    constant_velocity_plan,
+    fit_ridge_on_split,
+)
 from gradcurriculum.scenario.batch import ScenarioBatch
-from gradcurriculum.scenario.contract import DT_S, NUM_FUTURE, NUM_NEIGHBORS, NUM_PAST
+from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_NEIGHBORS
 
 
 @dataclass
@@ -93,31 +100,90 @@ class ExpertReplayPlanner:
         return np.array(context.expert_future, dtype=np.float64)
 
 
+def batch_arrays(batch: ScenarioBatch) -> dict[str, np.ndarray]:
+    """The batch's fields as numpy arrays (what ``planner.baselines`` reads); no copy on the CPU."""
+    return {name: t.detach().cpu().numpy() for name, t in batch.items() if name != "index"}
+
+
 class ConstantVelocityPlanner:
-    """Keeps the present velocity vector for 8 s (straight line, no braking): the naive anchor."""
+    """Keeps the present velocity vector for 8 s (straight line, no braking): the naive anchor.
+
+    The same function the open-loop baseline is scored with (``planner.baselines.constant_velocity_plan``).
+    """
 
     name = "constant-velocity"
 
     def plan(self, batch: ScenarioBatch, context: PlanContext | None = None) -> np.ndarray:
-        now = batch.ego_past[:, NUM_PAST - 1].double().cpu().numpy()  # (B, 7) present row
-        vx, vy = now[:, 3], now[:, 4]  # body frame [m/s]
-        t = DT_S * np.arange(1, NUM_FUTURE + 1)
-        yaw = np.arctan2(vy, np.maximum(vx, 1e-6)) * (np.hypot(vx, vy) > 0.1)
-        out = np.zeros((len(now), NUM_FUTURE, 3))
-        out[..., 0] = vx[:, None] * t
-        out[..., 1] = vy[:, None] * t
-        out[..., 2] = yaw[:, None]
-        return out
+        return constant_velocity_plan(batch_arrays(batch))
+
+
+class ConstantAccelerationPlanner:
+    """Holds the present speed, acceleration and yaw rate (``planner.baselines.constant_acceleration_plan``)."""
+
+    name = "constant-acceleration"
+
+    def plan(self, batch: ScenarioBatch, context: PlanContext | None = None) -> np.ndarray:
+        return constant_acceleration_plan(batch_arrays(batch))
+
+
+class RidgePlanner:
+    """A fitted ridge regression of the residual over constant velocity (``planner.baselines.RidgeModel``)."""
+
+    name = "ridge"
+
+    def __init__(self, model: RidgeModel):
+        self.model = model
+
+    @classmethod
+    def load(cls, path: str | Path) -> RidgePlanner:
+        """From a ``RidgeModel.save`` file (e.g. a grid's ``baselines/ridge.npz``)."""
+        try:
+            return cls(RidgeModel.load(path))
+        except ValueError as e:
+            raise ClosedLoopError(str(e)) from None
+
+    @classmethod
+    def fit_on_store(cls, data_dir: str | Path, split: str = "train") -> RidgePlanner:
+        """Fitted on one split of a store (its training split: never the split it is then driven on)."""
+        from gradcurriculum.scenario.store import ScenarioStore
+
+        try:
+            return cls(fit_ridge_on_split(ScenarioStore(data_dir), split))
+        except RidgeFitError as e:
+            raise ClosedLoopError(f"the ridge planner cannot be fitted: {e}") from None
+
+    def plan(self, batch: ScenarioBatch, context: PlanContext | None = None) -> np.ndarray:
+        return self.model.predict(batch_arrays(batch))
 
 
 PLANNERS = {"gameformer": GameFormerPlanner, "expert": ExpertReplayPlanner,
-            "constant-velocity": ConstantVelocityPlanner}
+            "constant-velocity": ConstantVelocityPlanner, "constant-acceleration": ConstantAccelerationPlanner,
+            "ridge": RidgePlanner}
+UNFITTED_REFERENCES = ("expert", "constant-velocity", "constant-acceleration")  # built from nothing
 
 
-def resolve_planner(ckpt_or_planner, planner: str | None = None) -> Planner:
-    """A Planner from a checkpoint path, a network, a Planner, or a reference planner's name."""
-    if planner in ("expert", "constant-velocity"):
+def baseline_planners(ridge: RidgeModel | None = None) -> dict[str, Planner]:
+    """The closed-loop planner of every ``planner.baselines`` baseline, by baseline name.
+
+    ``ridge`` (a fitted ``RidgeModel``) adds the ridge; without it the ridge is left out.
+    """
+    out: dict[str, Planner] = {"constant_velocity": ConstantVelocityPlanner(),
+                               "constant_acceleration": ConstantAccelerationPlanner()}
+    if ridge is not None:
+        out["ridge"] = RidgePlanner(ridge)
+    return out
+
+
+def resolve_planner(ckpt_or_planner, planner: str | None = None, data: str | Path | None = None) -> Planner:
+    """A Planner from a checkpoint path, a network, a Planner, or a reference planner's name.
+
+    ``planner="ridge"`` takes a ``RidgeModel``, a ridge ``.npz`` path, or (neither given) fits
+    on the ``train`` split of the store ``data``.
+    """
+    if planner in UNFITTED_REFERENCES:
         return PLANNERS[planner]()
+    if planner == "ridge":
+        return _ridge_planner(ckpt_or_planner, data)
     if planner not in (None, "gameformer"):
         raise ClosedLoopError(f"unknown planner {planner!r}; known: {', '.join(PLANNERS)}")
     if isinstance(ckpt_or_planner, (str, Path)):
@@ -127,3 +193,14 @@ def resolve_planner(ckpt_or_planner, planner: str | None = None) -> Planner:
     if ckpt_or_planner is not None and hasattr(ckpt_or_planner, "plan"):
         return ckpt_or_planner
     raise ClosedLoopError(f"not a planner, network or checkpoint path: {ckpt_or_planner!r}")
+
+
+def _ridge_planner(model_or_path, data: str | Path | None) -> RidgePlanner:
+    if isinstance(model_or_path, RidgeModel):
+        return RidgePlanner(model_or_path)
+    if isinstance(model_or_path, (str, Path)):
+        return RidgePlanner.load(model_or_path)
+    if model_or_path is None and data is not None:
+        return RidgePlanner.fit_on_store(data)
+    raise ClosedLoopError("the ridge planner needs a fitted model: a RidgeModel, a ridge .npz file (--ckpt), "
+                          "or a store to fit on (its train split)")

@@ -16,9 +16,12 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from gradcurriculum.curriculum.schedule import Schedule, effective_sample_size  # noqa: E402
-from gradcurriculum.experiments.tables import METRIC_LABELS  # noqa: E402
+from gradcurriculum.experiments.tables import METRIC_LABELS, baseline_label  # noqa: E402
 
 OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000")
+# Reference planners: dashed grey lines (never a method colour), each its own dash pattern so coinciding
+# lines stay apart.
+BASELINE_STYLES = (("#333333", (0, (6, 3))), ("#777777", (0, (3, 2))), ("#999999", (0, (8, 2, 2, 2))))
 
 
 def _colours(methods) -> dict[str, str]:
@@ -40,13 +43,32 @@ def save(fig, out_stem: str | Path) -> list[Path]:
     return paths
 
 
+def _baseline_values(baselines: pd.DataFrame | None, metric: str) -> list[tuple[str, float]]:
+    """[(baseline, value)] of one metric from a baselines table (columns baseline, metric, value)."""
+    if baselines is None or baselines.empty:
+        return []
+    rows = baselines[baselines["metric"] == metric]
+    return [(str(b), float(v)) for b, v in zip(rows["baseline"], rows["value"]) if np.isfinite(v)]
+
+
+def _baseline_lines(ax, baselines: pd.DataFrame | None, metric: str, vertical: bool = False) -> list:
+    """A dashed line per baseline at its value of ``metric`` (horizontal, or vertical), labelled."""
+    draw = ax.axvline if vertical else ax.axhline
+    names = list(pd.unique(baselines["baseline"])) if baselines is not None and not baselines.empty else []
+    lines = []
+    for name, v in _baseline_values(baselines, metric):
+        colour, dashes = BASELINE_STYLES[names.index(name) % len(BASELINE_STYLES)]
+        lines.append(draw(v, color=colour, ls=dashes, lw=1.3, zorder=2.5, label=baseline_label(name)))
+    return lines  # above the bars (zorder 1), below the seed dots (3)
+
+
 def _ordered_methods(results: pd.DataFrame, metric: str = "plan_ade") -> list[str]:
     means = results[results["metric"] == metric].groupby("method")["value"].mean()
     return list(means.sort_values().index)
 
 
-def bar_with_seeds(results: pd.DataFrame, metric: str = "plan_ade"):
-    """Mean bar per method, +-1 population sd whiskers, one marker per seed."""
+def bar_with_seeds(results: pd.DataFrame, metric: str = "plan_ade", baselines: pd.DataFrame | None = None):
+    """Mean bar per method, +-1 population sd whiskers, one marker per seed; baselines as dashed lines."""
     rows = results[results["metric"] == metric]
     methods = _ordered_methods(results, metric)
     colours = _colours(methods)
@@ -59,17 +81,24 @@ def bar_with_seeds(results: pd.DataFrame, metric: str = "plan_ade"):
     ax.set_xticks(range(len(methods)), methods, rotation=30, ha="right")
     ax.set_ylabel(METRIC_LABELS.get(metric, metric))
     ax.set_title(f"{METRIC_LABELS.get(metric, metric)}: mean ± 1 sd (ddof = 0), dots = seeds", fontsize=9)
+    if _baseline_lines(ax, baselines, metric):
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     return fig
 
 
-def dot_whisker(results: pd.DataFrame, metrics: list[str] | None = None):
-    """Methods x metrics: mean dot, +-1 sd whisker, per-seed markers; methods sorted by planning ADE."""
+def dot_whisker(results: pd.DataFrame, metrics: list[str] | None = None, baselines: pd.DataFrame | None = None):
+    """Methods x metrics: mean dot, +-1 sd whisker, per-seed markers; methods sorted by planning ADE.
+
+    Baselines: a dashed vertical line in each panel whose metric they have.
+    """
     metrics = metrics or [m for m in METRIC_LABELS if m in set(results["metric"])]
     methods = _ordered_methods(results)
     colours = _colours(methods)
     fig, axes = plt.subplots(1, len(metrics), figsize=(2.6 * len(metrics), 0.45 * len(methods) + 1.2), sharey=True,
                              squeeze=False)
+    legend = {}
     for ax, metric in zip(axes[0], metrics, strict=True):
+        legend |= {line.get_label(): line for line in _baseline_lines(ax, baselines, metric, vertical=True)}
         rows = results[results["metric"] == metric]
         for i, m in enumerate(methods):
             v = rows[rows["method"] == m]["value"].to_numpy()
@@ -81,13 +110,18 @@ def dot_whisker(results: pd.DataFrame, metrics: list[str] | None = None):
         ax.grid(axis="x", alpha=0.3)
     axes[0][0].set_yticks(range(len(methods)), methods)
     axes[0][0].invert_yaxis()
+    if legend:
+        fig.legend(list(legend.values()), list(legend), loc="upper center", bbox_to_anchor=(0.5, 0.0),
+                   ncol=len(legend), fontsize=7, frameon=False)  # below the panels (save crops tight)
     return fig
 
 
-def validation_curves(curves: pd.DataFrame, results: pd.DataFrame, metric: str = "plan_ade"):
+def validation_curves(curves: pd.DataFrame, results: pd.DataFrame, metric: str = "plan_ade",
+                      baselines: pd.DataFrame | None = None):
     """Validation ``metric`` per epoch for the best seed (lowest final value) of each method.
 
-    ``curves``: columns method, seed, epoch, metric, value (one row per run x epoch x metric).
+    ``curves``: columns method, seed, epoch, metric, value (one row per run x epoch x metric);
+    ``baselines`` (columns baseline, metric, value): a dashed horizontal line each.
     """
     rows = curves[curves["metric"] == metric]
     final = results[results["metric"] == metric]
@@ -101,6 +135,7 @@ def validation_curves(curves: pd.DataFrame, results: pd.DataFrame, metric: str =
         best_seed = fm.loc[fm["value"].idxmin(), "seed"]
         c = rows[(rows["method"] == m) & (rows["seed"] == best_seed)].sort_values("epoch")
         ax.plot(c["epoch"], c["value"], marker=".", color=colours[m], label=f"{m} (seed {best_seed})")
+    _baseline_lines(ax, baselines, metric)
     ax.set_xlabel("epoch")
     ax.set_ylabel(f"validation {METRIC_LABELS.get(metric, metric)}")
     ax.legend(fontsize=7)

@@ -5,10 +5,15 @@
     runs/<grid>/scores/<score>.parquet       scores from the reference run, computed once, shared
     runs/<grid>/results.parquet              one row per run x metric (method, seed, metric, value, ...)
     runs/<grid>/curves.parquet               one row per run x epoch x metric (validation curves)
+    runs/<grid>/baselines/metrics.json       reference planners' validation (and closed-loop) metrics, once per store
+    runs/<grid>/baselines/ridge.npz          the ridge baseline, fitted on the training split
+    runs/<grid>/baselines.parquet            one row per baseline x metric (baseline, metric, value)
 
 ``run_grid`` reads top to bottom: the reference run (the uniform baseline of the first seed,
-or a given checkpoint), the scores the methods need, every other run through a launcher
-(a local process pool, or Ray), then the tidy tables. A run with ``DONE`` is skipped; a run
+or a given checkpoint), the scores the methods need, the reference planners (constant
+velocity, constant acceleration, ridge: ``planner.baselines``; they are not methods and never
+enter results.parquet or the paired statistics), every other run through a launcher (a local
+process pool, or Ray), then the tidy tables. A run with ``DONE`` is skipped; a run
 without it resumes from its last checkpoint; a failed run is recorded in ``FAILED`` and
 does not stop the others.
 """
@@ -29,7 +34,7 @@ from omegaconf.errors import OmegaConfBaseException
 
 from gradcurriculum.config import ConfigError, parse_overrides
 from gradcurriculum.experiments.methods import DEFAULT_METHODS, build_weighting, get_method
-from gradcurriculum.io import write_bytes_atomic, write_text_atomic
+from gradcurriculum.io import write_bytes_atomic, write_json_atomic, write_text_atomic
 
 DEFAULT_SEEDS = (3407, 42, 2024)
 # Results metric -> metrics.jsonl key. pred_ade / pred_fde are computed as the release reports them
@@ -205,25 +210,31 @@ def execute_run(spec: RunSpec) -> RunOutcome:
 
 
 CLOSED_LOOP_FILE = "closed_loop.json"
+CLOSED_LOOP_AGENTS = (("nonreactive", "nr"), ("reactive", "r"))  # (agents mode, metric suffix)
 
 
 def closed_loop_metrics(spec: RunSpec, run_dir: Path, store) -> dict | None:
     """Closed-loop scores of a finished run's best checkpoint, computed once (``closed_loop.json``)."""
     path = run_dir / CLOSED_LOOP_FILE
-    if spec.closed_loop is None or path.exists() or set(store.manifest["source"]) != {"synthetic"}:
+    if spec.closed_loop is None or path.exists() or not _is_synthetic(store):
         return None
     from gradcurriculum.closedloop.evaluate import evaluate_closed_loop
 
     limit, horizon_s, replan = spec.closed_loop
     out = {}
-    for agents, suffix in (("nonreactive", "nr"), ("reactive", "r")):
+    for agents, suffix in CLOSED_LOOP_AGENTS:
         agg = evaluate_closed_loop(run_dir / "best.ckpt", spec.data, agents=agents, horizon_s=horizon_s,
                                    limit=limit or None, progress=False, replan_every=replan).aggregate
-        out[f"cls_{suffix}"] = float(agg[f"cls_{suffix}"])
-        out[f"collision_rate_{suffix}"] = float(agg["collision_rate"])
-        out[f"progress_{suffix}"] = float(agg["progress"])
+        out |= closed_loop_scores(agg, suffix)
     write_text_atomic(path, json.dumps(out, indent=2) + "\n")
     return out
+
+
+def closed_loop_scores(aggregate: dict, suffix: str) -> dict[str, float]:
+    """The grid's closed-loop metrics (cls_<s>, collision_rate_<s>, progress_<s>) of one agents mode."""
+    return {f"cls_{suffix}": float(aggregate[f"cls_{suffix}"]),
+            f"collision_rate_{suffix}": float(aggregate["collision_rate"]),
+            f"progress_{suffix}": float(aggregate["progress"])}
 
 
 # --- launchers -----------------------------------------------------------------------------
@@ -290,6 +301,8 @@ class GridResult:
     results: pd.DataFrame
     curves: pd.DataFrame
     wall_s: float
+    baselines: pd.DataFrame = field(default_factory=pd.DataFrame)  # baseline, metric, value (not methods)
+    baselines_error: str | None = None  # why the baselines could not be computed (baselines/FAILED)
 
     @property
     def failed(self) -> list[RunOutcome]:
@@ -398,6 +411,142 @@ def compute_scores(cfg: GridConfig, need: set[str], ckpt: Path | None) -> dict[s
     return {k: str(v) for k, v in files.items()}
 
 
+# --- baselines -----------------------------------------------------------------------------
+
+BASELINES_DIR = "baselines"
+BASELINE_SPLIT, BASELINE_TRAIN_SPLIT = "val", "train"
+# Results metric -> key of evaluate_baselines' metrics (the open-loop METRICS; baselines have no loss).
+BASELINE_METRICS = {name: key.removeprefix("val_") for name, key in METRICS.items() if name != "val_loss"}
+
+
+def _is_synthetic(store) -> bool:
+    return set(store.manifest["source"]) == {"synthetic"}
+
+
+def _closed_loop_settings(cfg: GridConfig, store) -> dict | None:
+    """What the baselines' closed loop runs with; None when the grid drives no closed loop on this store."""
+    if not cfg.closed_loop or not _is_synthetic(store):
+        return None
+    return {"split": BASELINE_SPLIT, "limit": int(cfg.closed_loop_limit),
+            "horizon_s": float(cfg.closed_loop_horizon_s), "replan_every": int(cfg.closed_loop_replan_every)}
+
+
+def _read_baselines(path: Path, content_hash: str) -> dict | None:
+    """The recorded baselines of this very store (same content hash), or None."""
+    if not path.exists():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return doc if isinstance(doc, dict) and doc.get("content_hash") == content_hash else None
+
+
+def _ridge_of(folder: Path, doc: dict | None, store):
+    """The saved ridge when ``doc`` is this store's record, else one fitted on the training split and
+    saved; None when the training split is too small (a stale file is then removed)."""
+    from gradcurriculum.planner.baselines import RidgeFitError, RidgeModel, fit_ridge_on_split
+
+    path = folder / "ridge.npz"
+    if doc is not None and path.exists():
+        try:
+            return RidgeModel.load(path)
+        except ValueError:
+            pass  # unreadable: fit again
+    try:
+        ridge = fit_ridge_on_split(store, BASELINE_TRAIN_SPLIT)
+    except RidgeFitError:
+        path.unlink(missing_ok=True)
+        return None
+    ridge.save(path)
+    return ridge
+
+
+def baseline_closed_loop(cfg: GridConfig, ridge=None) -> dict[str, dict[str, float]]:
+    """{baseline: cls_nr, cls_r, collision_rate_nr, ...} on the grid's closed-loop scenarios and settings.
+
+    The scenarios are split in one chunk per worker (a scenario's result depends on neither).
+    """
+    from gradcurriculum.closedloop import baseline_planners, evaluate_scenarios, scenarios_from_store
+
+    scenarios = scenarios_from_store(cfg.data, BASELINE_SPLIT, cfg.closed_loop_limit or None)
+    workers = max(1, min(parallelism(cfg), len(scenarios)))
+    chunk = -(-len(scenarios) // workers)  # ceil(n / workers) scenarios per chunk
+    out: dict[str, dict[str, float]] = {}
+    for name, planner in baseline_planners(ridge).items():
+        out[name] = {}
+        for agents, suffix in CLOSED_LOOP_AGENTS:
+            agg = evaluate_scenarios(scenarios, planner, agents, cfg.closed_loop_horizon_s, workers=workers,
+                                     progress=False, replan_every=cfg.closed_loop_replan_every,
+                                     batch_size=chunk).aggregate
+            out[name] |= closed_loop_scores(agg, suffix)
+    return out
+
+
+def baselines_table(doc: dict) -> pd.DataFrame:
+    """The tidy table of a baselines record: one row per baseline x metric, the grid's metric names."""
+    rows = []
+    for name, metrics in doc.get("metrics", {}).items():
+        rows += [{"baseline": name, "metric": metric, "value": float(metrics[key])}
+                 for metric, key in BASELINE_METRICS.items() if key in metrics]
+        rows += [{"baseline": name, "metric": metric, "value": float(value)}
+                 for metric, value in doc.get("closed_loop_metrics", {}).get(name, {}).items()]
+    return pd.DataFrame(rows, columns=["baseline", "metric", "value"])
+
+
+def grid_baselines(cfg: GridConfig) -> pd.DataFrame:
+    """The reference planners of ``planner.baselines`` on the grid's store, computed once per store.
+
+    Writes ``<out>/baselines/metrics.json`` (validation metrics, the ridge's lambda, the store's
+    content hash, closed-loop scores and their settings), ``<out>/baselines/ridge.npz`` and the
+    tidy ``<out>/baselines.parquet``. A record of the same store is reused; the closed loop
+    (synthetic stores, ``closed_loop=True``) is rerun only when its settings changed.
+    """
+    from gradcurriculum.scenario.store import ScenarioStore
+    from gradcurriculum.training.evaluate import evaluate_baselines
+
+    store = ScenarioStore(cfg.data)
+    folder = Path(cfg.out) / BASELINES_DIR
+    doc = _read_baselines(folder / "metrics.json", store.content_hash)
+    closed = _closed_loop_settings(cfg, store)
+    open_loop_needed = doc is None
+    closed_loop_needed = closed is not None and (doc is None or doc.get("closed_loop") != closed)
+    if open_loop_needed or closed_loop_needed:
+        t0 = time.time()
+        ridge = _ridge_of(folder, doc, store)
+        if open_loop_needed:
+            # without a ridge (too few training scenarios) evaluate_baselines records why in info["skipped"]
+            metrics, info = evaluate_baselines(store, BASELINE_SPLIT, BASELINE_TRAIN_SPLIT, ridge=ridge)
+            doc = {"store": str(store.root), "content_hash": store.content_hash, "split": BASELINE_SPLIT,
+                   "train_split": BASELINE_TRAIN_SPLIT, "metrics": metrics, "info": info,
+                   "closed_loop": None, "closed_loop_metrics": {}, "wall_s": {}}
+            doc["wall_s"]["open_loop"] = time.time() - t0
+        if closed_loop_needed:
+            t1 = time.time()
+            doc["closed_loop_metrics"] = baseline_closed_loop(cfg, ridge)
+            doc["closed_loop"] = closed
+            doc.setdefault("wall_s", {})["closed_loop"] = time.time() - t1
+        write_json_atomic(folder / "metrics.json", doc)
+    table = baselines_table(doc)
+    write_table(table, Path(cfg.out) / "baselines.parquet")
+    return table
+
+
+def baselines_or_failure(cfg: GridConfig) -> tuple[pd.DataFrame, str | None]:
+    """``grid_baselines``, or (an empty table, the error) recorded in ``<out>/baselines/FAILED``: like a
+    failed run, failed baselines do not stop the grid, and no stale ``baselines.parquet`` is left behind."""
+    folder = Path(cfg.out) / BASELINES_DIR
+    try:
+        table = grid_baselines(cfg)
+    except Exception as e:  # noqa: BLE001 - reported, the grid goes on
+        message = f"{type(e).__name__}: {e}"
+        (Path(cfg.out) / "baselines.parquet").unlink(missing_ok=True)
+        write_text_atomic(folder / "FAILED", message + "\n\n" + traceback.format_exc())
+        return pd.DataFrame(columns=["baseline", "metric", "value"]), message
+    (folder / "FAILED").unlink(missing_ok=True)
+    return table, None
+
+
 def run_grid(cfg: GridConfig) -> GridResult:
     """Run (or resume, or skip) every method x seed of the grid and write the tidy tables."""
     t0 = time.time()
@@ -409,6 +558,9 @@ def run_grid(cfg: GridConfig) -> GridResult:
     ckpt, outcomes = reference_checkpoint(cfg, need)
     score_files = compute_scores(cfg, need, ckpt)
 
+    # The reference planners, once per store (before the launcher, so they have the cores to themselves).
+    baselines, baselines_error = baselines_or_failure(cfg)
+
     # 3. Every other run, through the launcher; DONE runs return at once, others resume.
     done_already = {(o.method, o.seed) for o in outcomes}
     specs = [_spec(cfg, m, s, {k: v for k, v in score_files.items() if k in needed_scores([m])})
@@ -419,7 +571,7 @@ def run_grid(cfg: GridConfig) -> GridResult:
     results, curves = collect(cfg.out, cfg.methods, cfg.seeds)
     write_table(results, Path(cfg.out) / "results.parquet")
     write_table(curves, Path(cfg.out) / "curves.parquet")
-    return GridResult(Path(cfg.out), outcomes, results, curves, time.time() - t0)
+    return GridResult(Path(cfg.out), outcomes, results, curves, time.time() - t0, baselines, baselines_error)
 
 
 # --- results -------------------------------------------------------------------------------

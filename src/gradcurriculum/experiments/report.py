@@ -6,7 +6,10 @@
     report/figures/       <name>.png and <name>.pdf per figure
 
 Everything is a function of the grid directory's files (results.parquet, curves.parquet,
-scores/, grid.yaml), so a report regenerates in seconds without retraining.
+scores/, grid.yaml, and baselines.parquet + baselines/metrics.json where the grid has them),
+so a report regenerates in seconds without retraining. Baselines (reference planners) appear
+as labelled reference rows and dashed lines, never as methods; older grids without them
+report as before.
 """
 
 from __future__ import annotations
@@ -14,8 +17,10 @@ from __future__ import annotations
 import base64
 import html
 import importlib.metadata
+import json
 import os
 import platform
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -26,6 +31,7 @@ from omegaconf import OmegaConf
 from gradcurriculum.experiments import figures
 from gradcurriculum.experiments.grid import GridError, grid_status
 from gradcurriculum.experiments.tables import (
+    REFERENCE_SEPARATOR,
     Table,
     comparisons_table,
     correlation_table,
@@ -67,6 +73,20 @@ def _score_tables(grid_dir: Path):
     return {p.stem: read_scores(p) for p in sorted((grid_dir / "scores").glob("*.parquet"))}
 
 
+def _baselines(grid_dir: Path) -> tuple[pd.DataFrame | None, dict]:
+    """The grid's baselines table and their info (docs, skipped); (None, {}) for a grid without them."""
+    path = grid_dir / "baselines.parquet"
+    if not path.exists():
+        return None, {}
+    record = grid_dir / "baselines" / "metrics.json"
+    info = json.loads(record.read_text()).get("info", {}) if record.exists() else {}
+    return pd.read_parquet(path), info
+
+
+def _missing_baselines(info: dict) -> str:
+    return "".join(f" The {name} baseline is missing: {why}." for name, why in info.get("skipped", {}).items())
+
+
 def build_report(grid_dir: str | Path, out: str | Path) -> Report:
     """Write tables, figures, report.md and report.html for the grid at ``grid_dir``."""
     grid_dir, out = Path(grid_dir), Path(out)
@@ -84,11 +104,16 @@ def build_report(grid_dir: str | Path, out: str | Path) -> Report:
     # Tables.
     metrics = ["plan_ade", "plan_fde", "plan_ahe", "plan_fhe", "pred_ade", "pred_fde"]
     main = results[results["metric"].isin(metrics)]
-    report.tables += [metrics_table(main), per_seed_table(main, "plan_ade")]
+    baselines, baseline_info = _baselines(grid_dir)
+    docs = baseline_info.get("doc")
+    table = metrics_table(main, baselines=baselines, baseline_docs=docs)
+    table.caption += _missing_baselines(baseline_info) if table.reference_rows else ""
+    report.tables += [table, per_seed_table(main, "plan_ade")]
     closed = [m for m in ("cls_nr", "cls_r", "collision_rate_nr", "collision_rate_r", "progress_nr", "progress_r")
               if m in set(results["metric"])]
     if closed:
-        t = metrics_table(results[results["metric"].isin(closed)], closed, name="closed_loop")
+        t = metrics_table(results[results["metric"].isin(closed)], closed, name="closed_loop", baselines=baselines,
+                          baseline_docs=docs)
         t.caption = (f"Closed loop in the embedded simulator (NR: non-reactive agents, R: reactive; "
                      f"{cfg.get('closed_loop_limit', 0) or 'all'} validation scenarios, "
                      f"{cfg.get('closed_loop_horizon_s', 0)} s, nuPlan-style score 0-100 with a red-light "
@@ -118,13 +143,15 @@ def build_report(grid_dir: str | Path, out: str | Path) -> Report:
         png, _ = figures.save(fig, fig_dir / name)
         report.figures.append((name, caption, png))
 
-    add("plan_ade_bar", "Planning ADE per method: mean bar, ±1 sd (ddof = 0) whiskers, one dot per seed.",
-        figures.bar_with_seeds(main))
-    add("metrics_dots", "All metrics, methods sorted by mean planning ADE; dots = means, ticks = seeds.",
-        figures.dot_whisker(main))
+    has_baselines = baselines is not None and not baselines.empty
+    lines = " Dashed grey lines: the reference planners (baselines, not methods)." if has_baselines else ""
+    add("plan_ade_bar", "Planning ADE per method: mean bar, ±1 sd (ddof = 0) whiskers, one dot per seed." + lines,
+        figures.bar_with_seeds(main, baselines=baselines))
+    add("metrics_dots", "All metrics, methods sorted by mean planning ADE; dots = means, ticks = seeds." + lines,
+        figures.dot_whisker(main, baselines=baselines))
     if not curves.empty:
-        add("val_curves", "Validation planning ADE per epoch, best seed of each method.",
-            figures.validation_curves(curves, main))
+        add("val_curves", "Validation planning ADE per epoch, best seed of each method." + lines,
+            figures.validation_curves(curves, main, baselines=baselines))
     if "tracin" in scores:
         from gradcurriculum.curriculum.schedule import Schedule
 
@@ -217,14 +244,22 @@ def _table_html(t: Table) -> str:
             cells.loc[~mark, col] = cells.loc[~mark, col].map(html.escape)
     else:
         cells = cells.map(html.escape)
+    cells.index = [html.escape(str(i)) for i in cells.index]
+    body = cells.to_html(escape=False, border=0)
+    if t.reference_rows:  # a labelled separator row above the reference planners
+        first = html.escape(t.first_reference)
+        gap = (f'<tr class="reference"><th colspan="{cells.shape[1] + 1}">{html.escape(REFERENCE_SEPARATOR)}'
+               "</th></tr>\n    ")
+        body = re.sub(rf"<tr>(\s*<th>{re.escape(first)}</th>)", lambda m: gap + m.group(0), body, count=1)
     return (f'<figure class="table" id="table-{t.name}"><figcaption>{html.escape(t.caption)}</figcaption>'
-            + cells.to_html(escape=False, border=0) + "</figure>")
+            + body + "</figure>")
 
 
 _STYLE = """body{font-family:system-ui,sans-serif;max-width:1100px;margin:2em auto;padding:0 1em;color:#222}
 table{border-collapse:collapse;margin:.5em 0;font-size:.9em}th,td{padding:.25em .6em;border-bottom:1px solid #ddd;
 text-align:right}th{background:#f4f4f4}figure{margin:1.5em 0}figcaption{font-size:.9em;color:#444;margin:.3em 0}
-img{max-width:100%}pre{background:#f6f6f6;padding:1em;overflow-x:auto}"""
+img{max-width:100%}pre{background:#f6f6f6;padding:1em;overflow-x:auto}
+tr.reference th{text-align:left;font-style:italic;font-weight:normal;background:#fff;border-top:2px solid #999}"""
 
 # Marks the page with how many figures decoded, so a headless browser (and a reader's
 # devtools) can tell a broken image from a slow one.

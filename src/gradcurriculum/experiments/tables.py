@@ -23,6 +23,25 @@ METRIC_LABELS = {
 }
 HIGHER_IS_BETTER = {"cls_nr", "cls_r", "progress_nr", "progress_r"}  # closed-loop scores; all else: lower
 STD_NOTE = "std is the population std (ddof = 0) over seeds, as in the paper"
+BASELINE_PREFIX = "baseline: "
+REFERENCE_SEPARATOR = "reference planners (not methods)"
+
+
+def baseline_label(name: str) -> str:
+    """Row and legend label of a reference planner: ``constant_velocity`` -> ``baseline: constant velocity``."""
+    return BASELINE_PREFIX + name.replace("_", " ")
+
+
+def baseline_note(names: list[str], docs: dict[str, str] | None = None) -> str:
+    """The caption sentence that says what the baseline rows are."""
+    if docs is None:
+        from gradcurriculum.planner.baselines import BASELINES
+
+        docs = {n: spec.doc for n, spec in BASELINES.items()}
+    what = "; ".join(f"{n.replace('_', ' ')} = {docs[n]}" if n in docs else n.replace("_", " ") for n in names)
+    return ("Rows 'baseline: ...' are reference planners, not methods: one deterministic evaluation on the same "
+            "validation scenarios, so no std and no CV; never bold; not in the paired statistics. "
+            f"Baselines: {what}.")
 
 
 @dataclass
@@ -31,6 +50,12 @@ class Table:
     caption: str
     frame: pd.DataFrame  # cells as strings, index = row labels
     bold: pd.DataFrame | None = None  # same shape, True where the cell is the best of its column
+    reference_rows: int = 0  # the last rows are reference planners (baselines), set apart from the methods
+
+    @property
+    def first_reference(self) -> str | None:
+        """The label of the first reference row, or None."""
+        return str(self.frame.index[-self.reference_rows]) if self.reference_rows else None
 
     def _cells(self, fmt: str) -> pd.DataFrame:
         cells = self.frame.copy()
@@ -42,7 +67,12 @@ class Table:
         return cells
 
     def to_markdown(self) -> str:
-        return f"**{self.caption}**\n\n" + self._cells("md").to_markdown() + "\n"
+        cells = self._cells("md")
+        if self.reference_rows:  # a labelled empty row between the methods and the reference planners
+            k = len(cells) - self.reference_rows
+            gap = pd.DataFrame([[""] * cells.shape[1]], index=[f"*{REFERENCE_SEPARATOR}*"], columns=cells.columns)
+            cells = pd.concat([cells.iloc[:k], gap, cells.iloc[k:]])
+        return f"**{self.caption}**\n\n" + cells.to_markdown() + "\n"
 
     def to_latex(self) -> str:
         cells = self._cells("tex")
@@ -52,6 +82,11 @@ class Table:
         cells.columns = [str(c).replace("_", r"\_") for c in cells.columns]
         body = cells.style.to_latex(hrules=True, caption=self.caption.replace("_", r"\_"),
                                     label=f"tab:{self.name}", position_float="centering")
+        if self.reference_rows:  # a rule between the methods and the reference planners
+            first = cells.index[-self.reference_rows]
+            lines = body.split("\n")
+            at = next(i for i, line in enumerate(lines) if line.startswith(f"{first} &"))
+            body = "\n".join([*lines[:at], "\\midrule", *lines[at:]])
         return body
 
     def write(self, out_dir: str | Path) -> list[Path]:
@@ -66,8 +101,13 @@ def _best_mask(values: pd.DataFrame, higher: set[str] = frozenset()) -> pd.DataF
     return values.eq(best, axis=1) & values.notna()
 
 
-def metrics_table(results: pd.DataFrame, metrics: list[str] | None = None, name: str = "metrics") -> Table:
-    """Mean ± std per method and metric, with the CV of planning ADE."""
+def metrics_table(results: pd.DataFrame, metrics: list[str] | None = None, name: str = "metrics",
+                  baselines: pd.DataFrame | None = None, baseline_docs: dict[str, str] | None = None) -> Table:
+    """Mean ± std per method and metric, with the CV of planning ADE.
+
+    ``baselines`` (columns baseline, metric, value: a grid's ``baselines.parquet``) adds one
+    reference row per baseline below the methods: its single value, never bold, no CV.
+    """
     metrics = metrics or [m for m in METRIC_LABELS if m in set(results["metric"])]
     means, cells = {}, {}
     for metric in metrics:
@@ -84,7 +124,25 @@ def metrics_table(results: pd.DataFrame, metrics: list[str] | None = None, name:
                  f"higher is better for {', '.join(sorted(higher))}, lower for the rest")
     caption = (f"Mean ± std over seeds (n = {n.min()}" + (f"-{n.max()}" if n.max() != n.min() else "")
                + f"); {STD_NOTE}; CV = std / mean; {direction}; best in bold.")
-    return Table(name, caption, frame, _best_mask(values, higher))
+    bold = _best_mask(values, higher)
+    references = _reference_rows(baselines, metrics, frame.columns)
+    if references.empty:
+        return Table(name, caption, frame, bold)
+    frame = pd.concat([frame, references])
+    bold = bold.reindex(index=frame.index, columns=frame.columns, fill_value=False)
+    names = [b for b in pd.unique(baselines["baseline"]) if baseline_label(b) in references.index]
+    return Table(name, f"{caption} {baseline_note(names, baseline_docs)}", frame, bold, len(references))
+
+
+def _reference_rows(baselines: pd.DataFrame | None, metrics: list[str], columns) -> pd.DataFrame:
+    """One row of cells per baseline with any of ``metrics`` (its value, '' where it has none)."""
+    if baselines is None or baselines.empty:
+        return pd.DataFrame(columns=columns)
+    rows = {}
+    for name, group in baselines[baselines["metric"].isin(metrics)].groupby("baseline", sort=False):
+        value = dict(zip(group["metric"], group["value"]))
+        rows[baseline_label(name)] = {METRIC_LABELS.get(m, m): f"{value[m]:.3f}" for m in metrics if m in value}
+    return pd.DataFrame.from_dict(rows, orient="index").reindex(columns=columns).astype(object).fillna("")
 
 
 def per_seed_table(results: pd.DataFrame, metric: str = "plan_ade") -> Table:

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 
 from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
 
+PREDICTION_ANCHORS = ("position", "constant_velocity")
+
 
 @dataclass
 class PlannerConfig:
@@ -36,6 +38,12 @@ class PlannerConfig:
     future_hidden: int = 64  # future encoder MLP 5 -> future_hidden -> d_model
     plan_hidden: int = 256  # planning MLP 2*d_model -> plan_hidden -> horizon*2
     horizon: int = NUM_FUTURE  # predicted steps at 0.1 s
+    # --- training-recipe options of the network (off in ``paper``: the paper feeds raw inputs)
+    input_normalization: bool = False  # divide inputs by fixed per-channel scales (encoders.INPUT_SCALES)
+    curvature_output_scale: float = 1.0  # curvature [1/m] per unit of the planning MLP's output (see planning_head)
+    accel_output_scale: float = 1.0  # acceleration [m/s^2] per unit of the planning MLP's output
+    prediction_anchor: str = "position"  # position: modes regress offsets from the present position |
+    #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t)
 
     def __post_init__(self):
         if self.d_model % self.heads:
@@ -45,6 +53,10 @@ class PlannerConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.levels < 0:
             raise ValueError(f"levels must be >= 0, got {self.levels}")
+        if self.curvature_output_scale <= 0 or self.accel_output_scale <= 0:
+            raise ValueError("curvature_output_scale and accel_output_scale must be > 0")
+        if self.prediction_anchor not in PREDICTION_ANCHORS:
+            raise ValueError(f"prediction_anchor must be one of {PREDICTION_ANCHORS}, got {self.prediction_anchor!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 

@@ -41,15 +41,29 @@ class GaussianHead(nn.Module):
         )
         self.score = mlp(cfg.d_model, cfg.score_hidden, 1, act=nn.ELU)
 
-    def forward(self, content: torch.Tensor, origin_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """content (B, A, M, d), origin_xy (B, A, 2) -> trajectories (B, A, M, T, 4), scores (B, A, M).
+    def forward(self, content: torch.Tensor, anchor_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """content (B, A, M, d), anchor_xy (B, A, T, 2) -> trajectories (B, A, M, T, 4), scores (B, A, M).
 
-        The network regresses displacements from each agent's present position ``origin_xy``.
+        The network regresses displacements from each agent's anchor (``prediction_anchor``).
         """
         B, A, M, _ = content.shape
         out = self.trajectory(content).view(B, A, M, self.horizon, 4)  # (B, A, M, T, 4)
-        offset = torch.cat([origin_xy, torch.zeros_like(origin_xy)], dim=-1)  # (B, A, 4): sigmas untouched
-        return out + offset[:, :, None, None, :], self.score(content).squeeze(-1)
+        offset = torch.cat([anchor_xy, torch.zeros_like(anchor_xy)], dim=-1)  # (B, A, T, 4): sigmas untouched
+        return out + offset[:, :, None], self.score(content).squeeze(-1)
+
+
+def prediction_anchor(scene: SceneEncoding, num_agents: int, horizon: int, kind: str = "position") -> torch.Tensor:
+    """(B, A, T, 2) [m] what each decoded agent's modes are offsets from.
+
+    ``position``: the present position at every step (the paper). ``constant_velocity``: the
+    present position + v t, so an untrained head already predicts constant velocity and the
+    network learns the residual.
+    """
+    xy = scene.agent_xy[:, :num_agents, None, :]  # (B, A, 1, 2)
+    if kind == "position":
+        return xy.expand(-1, -1, horizon, -1)
+    t = DT_S * torch.arange(1, horizon + 1, device=xy.device, dtype=xy.dtype)  # (T,) [s]
+    return xy + scene.agent_velocity[:, :num_agents, None, :] * t[:, None]  # (B, A, T, 2)
 
 
 def max_over_steps(hidden: torch.Tensor, layer: nn.Linear) -> torch.Tensor:
@@ -105,6 +119,7 @@ class InitialDecoder(nn.Module):
     def __init__(self, cfg: PlannerConfig):
         super().__init__()
         self.num_agents, self.modes = cfg.num_agents, cfg.modes
+        self.horizon, self.anchor = cfg.horizon, cfg.prediction_anchor
         self.mode_embedding = nn.Embedding(cfg.modes, cfg.d_model)
         self.agent_embedding = nn.Embedding(cfg.num_agents, cfg.d_model)
         self.cross = CrossAttentionBlock(cfg.d_model, cfg.heads, cfg.ff, cfg.dropout)
@@ -121,7 +136,7 @@ class InitialDecoder(nn.Module):
         query = self.queries(scene)  # (B, A, M, d)
         B, A, M, d = query.shape
         content = self.cross(query.reshape(B, A * M, d), scene.tokens, scene.valid).view(B, A, M, d)
-        trajectories, scores = self.head(content, scene.agent_xy[:, :A])
+        trajectories, scores = self.head(content, prediction_anchor(scene, A, self.horizon, self.anchor))
         return LevelOutput(content, trajectories, scores)
 
 
@@ -131,6 +146,7 @@ class InteractionDecoder(nn.Module):
     def __init__(self, cfg: PlannerConfig):
         super().__init__()
         self.num_agents = cfg.num_agents
+        self.horizon, self.anchor = cfg.horizon, cfg.prediction_anchor
         self.interaction = SelfAttentionBlock(cfg.d_model, cfg.heads, cfg.ff, cfg.dropout)
         self.cross = CrossAttentionBlock(cfg.d_model, cfg.heads, cfg.ff, cfg.dropout)
         self.head = GaussianHead(cfg)
@@ -166,7 +182,7 @@ class InteractionDecoder(nn.Module):
         B, A, M, d = query.shape
         query_valid = key_valid[:, :, None, :].expand(B, A, M, -1).reshape(B, A * M, -1)  # (B, A * M, A + L)
         content = self.cross(query.reshape(B, A * M, d), keys, query_valid).view(B, A, M, d)
-        trajectories, scores = self.head(content, scene.agent_xy[:, :A])
+        trajectories, scores = self.head(content, prediction_anchor(scene, A, self.horizon, self.anchor))
         return LevelOutput(content, trajectories, scores)
 
 

@@ -26,6 +26,16 @@ from gradcurriculum.scenario.contract import (
     POLYLINE_CHANNELS,
 )
 
+# Fixed divisors per input channel when ``input_normalization`` is on: positions in units of 20 m,
+# speeds of 10 m/s, accelerations of 2 m/s^2, sizes of 5 m, so every input is O(1). Raw inputs of
+# tens of metres saturate the LSTM gates and the first point-MLP layers from the first step.
+INPUT_SCALES = {"x": 20.0, "y": 20.0, "vx": 10.0, "vy": 10.0, "ax": 2.0, "ay": 2.0, "length": 5.0, "width": 5.0}
+
+
+def input_scale(channels: tuple[str, ...], enabled: bool) -> torch.Tensor:
+    """(F,) multipliers of the input channels: 1 / INPUT_SCALES[channel], or ones when disabled."""
+    return torch.tensor([1.0 / INPUT_SCALES.get(c, 1.0) if enabled else 1.0 for c in channels])
+
 
 @dataclass
 class SceneEncoding:
@@ -35,6 +45,7 @@ class SceneEncoding:
     valid: torch.Tensor  # (B, L) bool, False = padding (never attended to)
     agent_xy: torch.Tensor  # (B, 1 + N, 2) present position of the ego and every neighbour slot [m]
     agent_valid: torch.Tensor  # (B, 1 + N) bool, the ego is always valid
+    agent_velocity: torch.Tensor  # (B, 1 + N, 2) present vx, vy [m/s] in the ego frame
     ego_state: torch.Tensor  # (B, 4) present ego x [m], y [m], heading [rad], speed [m/s]
     route_lanes: torch.Tensor  # (B, R, P, 3) raw route polylines, padded points zeroed
     route_valid: torch.Tensor  # (B, R, P) bool
@@ -59,13 +70,23 @@ def fill_unobserved_frames(history: torch.Tensor, observed: torch.Tensor) -> tor
 class HistoryEncoder(nn.Module):
     """A multi-layer LSTM over a 21-frame history; its last output is the agent's token."""
 
-    def __init__(self, in_features: int, d_model: int, layers: int):
+    def __init__(self, channels: tuple[str, ...], d_model: int, layers: int, normalize: bool = False):
         super().__init__()
-        self.lstm = nn.LSTM(in_features, d_model, layers, batch_first=True)
+        self.lstm = nn.LSTM(len(channels), d_model, layers, batch_first=True)
+        self.normalize = normalize
+        self.register_buffer("scale", input_scale(channels, normalize), persistent=False)
 
     def forward(self, history: torch.Tensor) -> torch.Tensor:
         """history (S, T, F) -> (S, d), S sequences (for neighbours S = B * N, one call for all slots)."""
-        out, _ = self.lstm(history)  # (S, T, d)
+        if self.normalize:
+            history = history * self.scale.to(history.dtype)
+        if history.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            # oneDNN has a bf16 LSTM only on CPUs with AVX-512 (BF16); elsewhere it fails to build the
+            # primitive. The LSTM is a small share of the work, so it runs in its weights' dtype everywhere.
+            with torch.autocast("cpu", enabled=False):
+                out, _ = self.lstm(history.to(self.lstm.weight_ih_l0.dtype))  # (S, T, d)
+        else:
+            out, _ = self.lstm(history)  # (S, T, d)
         return out[:, -1]
 
 
@@ -88,12 +109,14 @@ class PolylineEncoder(nn.Module):
     points is padding (the release's rule), so a token never mixes real and padded points.
     """
 
-    def __init__(self, in_features: int, points: int, cfg: PlannerConfig):
+    def __init__(self, channels: tuple[str, ...], points: int, cfg: PlannerConfig):
         super().__init__()
         if points % cfg.segment_points:
             raise ValueError(f"{points} polyline points do not split into windows of {cfg.segment_points}")
         self.segment_points = cfg.segment_points
-        self.point_mlp = mlp(in_features, cfg.point_hidden, cfg.point_hidden2, cfg.d_model)
+        self.point_mlp = mlp(len(channels), cfg.point_hidden, cfg.point_hidden2, cfg.d_model)
+        self.normalize = cfg.input_normalization
+        self.register_buffer("scale", input_scale(channels, self.normalize), persistent=False)
         self.register_buffer("position", sinusoidal_encoding(points, cfg.d_model), persistent=False)
         self.drop = nn.Dropout(cfg.dropout)
 
@@ -103,6 +126,8 @@ class PolylineEncoder(nn.Module):
         W = self.segment_points
         S = P // W
         points = torch.where(valid[..., None], points, 0.0)  # padding is zero whatever the store holds
+        if self.normalize:
+            points = points * self.scale.to(points.dtype)
         # The last layer's bias joins the position encoding: one pass over (B, E, P, d) less.
         hidden, last = self.point_mlp[:-1](points), self.point_mlp[-1]
         h = self.drop(F.linear(hidden, last.weight) + (self.position + last.bias))  # (B, E, P, d)
@@ -117,10 +142,11 @@ class SceneEncoder(nn.Module):
     def __init__(self, cfg: PlannerConfig):
         super().__init__()
         d = cfg.d_model
-        self.ego_lstm = HistoryEncoder(len(EGO_PAST_CHANNELS), d, cfg.lstm_layers)
-        self.neighbor_lstm = HistoryEncoder(len(NEIGHBOR_PAST_CHANNELS), d, cfg.lstm_layers)
-        self.lane_encoder = PolylineEncoder(len(LANE_CHANNELS), LANE_POINTS, cfg)
-        self.crosswalk_encoder = PolylineEncoder(len(POLYLINE_CHANNELS), CROSSWALK_POINTS, cfg)
+        norm = cfg.input_normalization
+        self.ego_lstm = HistoryEncoder(EGO_PAST_CHANNELS, d, cfg.lstm_layers, norm)
+        self.neighbor_lstm = HistoryEncoder(NEIGHBOR_PAST_CHANNELS, d, cfg.lstm_layers, norm)
+        self.lane_encoder = PolylineEncoder(LANE_CHANNELS, LANE_POINTS, cfg)
+        self.crosswalk_encoder = PolylineEncoder(POLYLINE_CHANNELS, CROSSWALK_POINTS, cfg)
         self.fusion = nn.ModuleList(
             SelfAttentionBlock(d, cfg.heads, cfg.ff, cfg.dropout) for _ in range(cfg.encoder_layers)
         )
@@ -163,10 +189,11 @@ class SceneEncoder(nn.Module):
             x = layer(x, valid)
 
         present = torch.cat([ego[:, None, -1, :2], neighbors[:, :, -1, :2]], dim=1)  # (B, 1 + N, 2)
+        velocity = torch.cat([ego[:, None, -1, 3:5], neighbors[:, :, -1, 3:5]], dim=1)  # (B, 1 + N, 2)
         ego_state = ego[:, -1, :4]  # (B, 4) x, y, heading, vx: the speed is the body-frame vx
         route_valid = batch.route_lanes_valid
         route = torch.where(route_valid[..., None], batch.route_lanes.to(dtype), 0.0)  # (B, R, P, 3)
-        return SceneEncoding(x, valid, present, agent_valid, ego_state, route, route_valid)
+        return SceneEncoding(x, valid, present, agent_valid, velocity, ego_state, route, route_valid)
 
     def forward(self, batch: ScenarioBatch) -> SceneEncoding:
         ego, neighbors = self.agent_histories(batch)

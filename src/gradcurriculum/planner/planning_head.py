@@ -55,7 +55,7 @@ class PlanningHead(nn.Module):
     def __init__(self, cfg: PlannerConfig):
         super().__init__()
         self.horizon = cfg.horizon
-        self.route_encoder = PolylineEncoder(len(POLYLINE_CHANNELS), ROUTE_LANE_POINTS, cfg)
+        self.route_encoder = PolylineEncoder(POLYLINE_CHANNELS, ROUTE_LANE_POINTS, cfg)
         self.route_attention = CrossAttentionBlock(cfg.d_model, cfg.heads, cfg.ff, cfg.dropout)
         self.controls = nn.Sequential(
             nn.Linear(2 * cfg.d_model, cfg.plan_hidden), nn.ELU(), nn.Dropout(cfg.dropout),
@@ -68,6 +68,14 @@ class PlanningHead(nn.Module):
         # earlier layer still gets a gradient at the first step.
         nn.init.normal_(self.controls[-1].weight, std=1e-3)
         nn.init.zeros_(self.controls[-1].bias)
+        # Output units: a curvature of 0.01 1/m held at 10 m/s for 8 s moves the plan's end by
+        # about 30 m sideways, so one optimizer step on raw curvature outputs swings the plan by
+        # metres and the head barely learns (an MLP on crude features with this rollout: 8-13 m
+        # planADE in raw units, 3.1 m with curvature in units of 0.01 1/m). The scales set the
+        # physical size of one output unit; 1 (raw, the paper) multiplies by nothing.
+        scale = (cfg.accel_output_scale, cfg.curvature_output_scale)
+        self.register_buffer("output_scale", torch.tensor(scale), persistent=False)
+        self.scaled = scale != (1.0, 1.0)
 
     def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                 ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -81,4 +89,6 @@ class PlanningHead(nn.Module):
         route_context = self.route_attention(ego_content, tokens, token_valid)  # (B, M, d)
         pooled = torch.cat([ego_content, route_context], dim=-1).max(dim=1).values  # (B, 2d) max over modes
         controls = self.controls(pooled).view(-1, self.horizon, 2)  # (B, T, 2)
+        if self.scaled:
+            controls = controls * self.output_scale.to(controls.dtype)
         return unicycle_rollout(controls, ego_state)

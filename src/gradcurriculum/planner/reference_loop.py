@@ -12,19 +12,19 @@ from __future__ import annotations
 
 import torch
 
-from gradcurriculum.planner.decoders import LevelOutput
+from gradcurriculum.planner.decoders import LevelOutput, prediction_anchor
 from gradcurriculum.planner.model import GameFormer, PlannerOutput
 from gradcurriculum.scenario.batch import ScenarioBatch
 
 
 def _decode_per_agent(level, query: torch.Tensor, keys: torch.Tensor, key_valid: torch.Tensor,
-                      origin_xy: torch.Tensor) -> LevelOutput:
-    """query (B, A, M, d); key_valid (B, Lk) shared or (B, A, Lk) per agent; origin_xy (B, A, 2)."""
+                      anchor_xy: torch.Tensor) -> LevelOutput:
+    """query (B, A, M, d); key_valid (B, Lk) shared or (B, A, Lk) per agent; anchor_xy (B, A, T, 2)."""
     contents, trajectories, scores = [], [], []
     for i in range(query.shape[1]):
         valid_i = key_valid if key_valid.dim() == 2 else key_valid[:, i]  # (B, Lk)
         content = level.cross(query[:, i], keys, valid_i)[:, None]  # (B, 1, M, d)
-        trajectory, score = level.head(content, origin_xy[:, i : i + 1])  # (B, 1, M, T, 4), (B, 1, M)
+        trajectory, score = level.head(content, anchor_xy[:, i : i + 1])  # (B, 1, M, T, 4), (B, 1, M)
         contents.append(content)
         trajectories.append(trajectory)
         scores.append(score)
@@ -39,7 +39,7 @@ def forward_loop(model: GameFormer, batch: ScenarioBatch) -> PlannerOutput:
     scene = encoder.fuse(batch, torch.stack(tokens, dim=1), ego, neighbors)  # agent tokens (B, 1 + N, d)
 
     A = decoder.level0.num_agents
-    origin = scene.agent_xy[:, :A]  # (B, A, 2)
+    origin = prediction_anchor(scene, A, model.config.horizon, model.config.prediction_anchor)  # (B, A, T, 2)
     levels = [_decode_per_agent(decoder.level0, decoder.level0.queries(scene), scene.tokens, scene.valid, origin)]
     for level in decoder.levels:
         previous = levels[-1]

@@ -14,6 +14,8 @@ import torch
 
 from gradcurriculum.planner.losses import per_scenario_loss
 from gradcurriculum.planner.metrics import METRIC_COUNTS, per_scenario_metrics
+from gradcurriculum.scenario.batch import ScenarioBatch
+from gradcurriculum.scenario.contract import NUM_PREDICTED
 from gradcurriculum.scenario.store import ScenarioDataset, ScenarioStore, StoreError
 from gradcurriculum.training.checkpoint import load_planner
 
@@ -82,15 +84,104 @@ def evaluate_model(model, store: ScenarioStore, split: str = "val", batch_size: 
 
 
 def evaluate(ckpt: str | Path, data_dir: str | Path, split: str = "val", batch_size: int = 32,
-             preset: str | None = None, device: str = "cpu") -> dict:
-    """Load a checkpoint and evaluate it on one split of a store.
+             preset: str | None = None, device: str = "cpu", baselines: bool = True) -> dict:
+    """Load a checkpoint and evaluate it on one split of a store, beside the reference planners.
 
     Returns ``{"loss", "loss_planning", "plan_ade", "plan_fde", "plan_ahe", "plan_fhe",
-    "pred_ade_release", ..., "num_scenarios", "split", "checkpoint", "epoch", "preset"}``.
+    "pred_ade_release", ..., "num_scenarios", "split", "checkpoint", "epoch", "preset"}`` and,
+    with ``baselines``, ``"baselines"`` ({baseline: metrics}, see ``evaluate_baselines``; the
+    ridge fitted on the store's ``train`` split) and ``"baselines_info"``.
     Raises ``CheckpointError`` (corrupt / other preset) or ``StoreError`` (bad store/split).
     """
     model, meta = load_planner(ckpt, preset=preset)
     store = ScenarioStore(data_dir)
     check_store_for_planner(store, model.config)
     result = evaluate_model(model, store, split, batch_size, device)
-    return {**result, "split": split, "checkpoint": str(ckpt), "epoch": meta.get("epoch"), "preset": meta.get("preset")}
+    out = {**result, "split": split, "checkpoint": str(ckpt), "epoch": meta.get("epoch"), "preset": meta.get("preset")}
+    if baselines:
+        out["baselines"], out["baselines_info"] = evaluate_baselines(
+            store, split, num_predicted=model.config.num_predicted)
+    return out
+
+
+# Columns of the comparison table: label -> metric key.
+COMPARISON_COLUMNS = {"planADE [m]": "plan_ade", "planFDE [m]": "plan_fde",
+                      "predADE (release) [m]": "pred_ade_release", "predADE top [m]": "pred_ade_top"}
+
+
+def comparison_table(result: dict) -> str:
+    """``evaluate``'s result as aligned text: the checkpoint, then each baseline with its one-line doc.
+
+    A baseline that could not be fitted gets a line saying why instead of numbers.
+    """
+    info = result.get("baselines_info", {})
+    docs = info.get("doc", {})
+    rows = [("checkpoint", result, "")]
+    rows += [(name, metrics, docs.get(name, "")) for name, metrics in result.get("baselines", {}).items()]
+    width = max(len(name) for name, _, _ in rows) + 2
+    cols = [len(label) + 2 for label in COMPARISON_COLUMNS]  # right-aligned numbers under each label
+    lines = [" " * width + "".join(f"{label:>{w}}" for label, w in zip(COMPARISON_COLUMNS, cols))]
+    for name, metrics, doc in rows:
+        values = [metrics.get(key, float("nan")) for key in COMPARISON_COLUMNS.values()]
+        cells = "".join(f"{v:>{w}.3f}" for v, w in zip(values, cols))
+        lines.append(f"{name:<{width}}{cells}" + (f"   {doc}" if doc else ""))
+    for name, why in info.get("skipped", {}).items():
+        lines.append(f"{name:<{width}}skipped: {why}")
+    ridge = info.get("ridge")
+    if ridge:
+        lines.append(f"(ridge: lambda {ridge['lambda']:g} by cross-validation on {ridge['num_train']} "
+                     f"{info.get('train_split', 'train')} scenarios" + (f"; {ridge['note']}" if "note" in ridge else "")
+                     + ")")
+    return "\n".join(lines)
+
+
+# --- baselines ----------------------------------------------------------------------------------
+
+
+def evaluate_baselines(store: ScenarioStore, split: str = "val", train_split: str = "train",
+                       batch_size: int = 256, names: tuple[str, ...] | None = None,
+                       ridge=None, num_predicted: int = NUM_PREDICTED) -> tuple[dict[str, dict[str, float]], dict]:
+    """Metrics of every baseline (``planner.baselines``) on one split, fitted on ``train_split`` only.
+
+    Returns ``({baseline: metrics}, info)``; ``info`` holds each baseline's one-line doc, the
+    ridge's chosen lambda and its training count, and ``skipped`` ({name: why}) for a baseline
+    that could not be fitted (a store without a training split gets the unfitted ones only).
+    A fitted ``ridge`` (``RidgeModel``) may be passed in to skip the fit. Neighbours are
+    predicted for the first ``num_predicted`` slots, as the planner being compared predicts.
+    """
+    from gradcurriculum.planner.baselines import (
+        BASELINES,
+        RidgeFitError,
+        baseline_output,
+        fit_ridge_on_split,
+        plan_function,
+    )
+
+    names = tuple(names or BASELINES)
+    rows = ScenarioDataset(store, split).rows
+    info: dict = {"doc": {n: BASELINES[n].doc for n in names}, "skipped": {}, "split": split,
+                  "train_split": train_split}
+    if "ridge" in names and ridge is None:
+        try:
+            ridge = fit_ridge_on_split(store, train_split)
+        except RidgeFitError as e:
+            info["skipped"]["ridge"] = str(e)
+    if ridge is not None and "ridge" in names:
+        info["ridge"] = {"lambda": ridge.lam, "num_train": ridge.num_train, "cv_plan_ade": ridge.cv_plan_ade}
+        if split == train_split:
+            info["ridge"]["note"] = f"scored on its own training split {split!r}: optimistic"
+    active = [n for n in names if n not in info["skipped"]]
+    sums = {n: MetricSums() for n in active}
+    for i in range(0, len(rows), batch_size):
+        chunk = rows[i : i + batch_size]
+        arrays = store.gather(chunk)
+        batch = ScenarioBatch.from_numpy(arrays, chunk)
+        nan = torch.full((len(chunk),), float("nan"), dtype=torch.float64)  # baselines have no loss
+        for n in active:
+            output = baseline_output(arrays, plan_function(n, ridge)(arrays), num_predicted)
+            sums[n].update(nan, nan, per_scenario_metrics(output, batch))
+    results = {}
+    for n in active:
+        r = sums[n].result()
+        results[n] = {k: v for k, v in r.items() if k not in ("loss", "loss_planning")}
+    return results, info

@@ -60,6 +60,14 @@ def lr_factor(cfg: TrainConfig, epochs_done: int) -> float:
     return 1.0
 
 
+def cosine_factor(cfg: TrainConfig, step: int, total_steps: int) -> float:
+    """LR multiplier at optimizer step ``step`` (0-based): linear warm-up, then cosine to ``min_lr_ratio``."""
+    if step < cfg.warmup_steps:
+        return (step + 1) / cfg.warmup_steps
+    progress = min(1.0, (step - cfg.warmup_steps) / max(1, total_steps - cfg.warmup_steps))
+    return cfg.min_lr_ratio + (1 - cfg.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
 def json_safe(row: dict) -> dict:
     """NaN / inf become null, so every metrics.jsonl line is strict JSON."""
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in row.items()}
@@ -123,6 +131,10 @@ class PlannerModule(L.LightningModule):
         # LambdaLR's state_dict holds only plain numbers (a lambda is not saved), so checkpoints
         # stay weights_only-loadable; MultiStepLR would pickle a Counter.
         cfg = self.cfg
+        if cfg.lr_schedule == "cosine":
+            total = int(self.trainer.estimated_stepping_batches)
+            sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: cosine_factor(cfg, s, total))
+            return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
         sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda e: lr_factor(cfg, e))
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "epoch"}}
 
@@ -137,7 +149,10 @@ class PlannerModule(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         output = self.model(batch)
-        per_scenario = per_scenario_loss(output, batch).total  # (B,)
+        terms = per_scenario_loss(output, batch)
+        per_scenario = terms.total  # (B,)
+        if self.cfg.plan_loss_weight != 1.0:
+            per_scenario = per_scenario + (self.cfg.plan_loss_weight - 1.0) * terms.planning
         if self.mechanism == "loss":
             w = self.row_weights[batch.index]  # (B,)
             loss = (w * per_scenario).mean()  # Algorithm 1: (1/|B|) sum_i w_i l_i
