@@ -55,6 +55,7 @@ class TrainConfig:
     warmup_steps: int = 0  # cosine: optimizer steps of linear warm-up from 0 to lr
     min_lr_ratio: float = 0.0  # cosine: the final lr as a fraction of lr
     plan_loss_weight: float = 1.0  # multiplies the planning terms of the training loss (paper: 1)
+    fused_optimizer: bool = True  # AdamW's fused kernel (32-true only): the same update, its step 4-7x faster on a CPU
     grad_clip: float = 5.0  # gradient-norm clip (0 = off)
     # --- per-scenario weights
     weighting: str = "loss"  # loss: w_i multiplies scenario i's loss | sampling: draw scenarios ~ w

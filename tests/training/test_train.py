@@ -62,7 +62,8 @@ def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, 
     import lightning as L
     L.seed_everything(cfg.seed, verbose=False)
     model = build_model(planner_config(cfg))
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    fused = (cfg.fused_optimizer and cfg.precision == "32-true") or None  # the trainer's kernel choice
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)
     for epoch in (1, 2):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * lr_factor(cfg, epoch - 1)

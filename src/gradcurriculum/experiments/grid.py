@@ -80,20 +80,33 @@ class GridConfig:
     progress: bool = True
 
 
+# The recipe that makes the small planners learn within CPU budgets (measured in the closing note of
+# the planner-learning issue; each is a documented config field, and `paper` sets none of them):
+# inputs in O(1) units, predictions as residuals over constant velocity, curvature outputs in units
+# of 0.01 1/m (raw curvature outputs were the largest single cause of slow learning), no dropout
+# (short runs underfit; dropout's mask draws were also 20 % of a CPU step), cosine LR with
+# warm-up, the planning terms weighted 3x against the 2 x 11 prediction terms, clipping at 1.
+LEARNING_RECIPE = [
+    "planner_overrides.input_normalization=true", "planner_overrides.prediction_anchor=constant_velocity",
+    "planner_overrides.curvature_output_scale=0.01", "planner_overrides.dropout=0.0",
+    "lr_schedule=cosine", "plan_loss_weight=3.0", "grad_clip=1.0",
+]
+
 # What each preset sets: train overrides and curriculum/grid fields. The data size belongs to the
 # dataset (`data synth`); `demo` documents the size it is tuned for.
 GRID_PRESETS: dict[str, dict] = {
     # Seconds per run: for tests.
     "tiny": {"train": ["preset=tiny", "epochs=3", "batch_size=4", "accumulate=1", "lr=1e-3", "lr_step_epochs=2"],
              "e_warm": 1, "e_ramp": 2},
-    # The main job on a 2-core CPU: the whole default grid (7 methods x 3 seeds) in about 15 minutes
-    # on the demo data (800 + 200 scenarios). The tiny planner keeps the level-k structure and
-    # trains ~80 scenarios/s on one thread; 5 epochs, the schedule compressed accordingly.
-    "demo": {"train": ["preset=tiny", "epochs=5", "batch_size=16", "accumulate=1", "lr=2e-3", "lr_step_epochs=3"],
-             "e_warm": 1, "e_ramp": 3, "closed_loop": True},
-    # A serious CPU experiment (hours): the cpu planner, the paper's schedule compressed to 12 epochs.
-    "cpu": {"train": ["preset=cpu", "epochs=12", "batch_size=16", "accumulate=2", "lr=5e-4", "lr_step_epochs=4"],
-            "e_warm": 2, "e_ramp": 6},
+    # The main job on a 2-core CPU: the whole default grid (7 methods x 3 seeds) on the demo data
+    # (800 + 200 scenarios) with the tiny planner and the learning recipe.
+    "demo": {"train": ["preset=tiny", *LEARNING_RECIPE, "epochs=6", "batch_size=16", "accumulate=1", "lr=2e-3",
+                       "warmup_steps=25"],
+             "e_warm": 1, "e_ramp": 4, "closed_loop": True},
+    # A serious CPU experiment (about an hour per run on 5,148 scenarios): the cpu planner and the recipe.
+    "cpu": {"train": ["preset=cpu", *LEARNING_RECIPE, "epochs=6", "batch_size=16", "accumulate=1", "lr=1e-3",
+                      "warmup_steps=100"],
+            "e_warm": 1, "e_ramp": 4},
     # The paper: GameFormer 9.96M, 20 epochs, AdamW 1e-4 / 1e-4, x0.5 every 5, 8 x 4, FP16 on GPUs.
     "paper": {"train": ["preset=paper", "epochs=20", "batch_size=8", "accumulate=4", "lr=1e-4",
                         "lr_step_epochs=5", "precision=16-mixed"],

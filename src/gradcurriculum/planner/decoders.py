@@ -40,6 +40,12 @@ class GaussianHead(nn.Module):
             nn.Linear(cfg.traj_hidden, cfg.horizon * 4),
         )
         self.score = mlp(cfg.d_model, cfg.score_hidden, 1, act=nn.ELU)
+        if cfg.prediction_anchor == "constant_velocity":
+            # Start every mode at the anchor (as the planning head starts near constant velocity):
+            # random offsets of the default init put the top-scored mode metres off the anchor.
+            # Not exactly zero, so the modes still differ and each learns its own residual.
+            nn.init.normal_(self.trajectory[-1].weight, std=1e-3)
+            nn.init.zeros_(self.trajectory[-1].bias)
 
     def forward(self, content: torch.Tensor, anchor_xy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """content (B, A, M, d), anchor_xy (B, A, T, 2) -> trajectories (B, A, M, T, 4), scores (B, A, M).

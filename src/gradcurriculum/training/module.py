@@ -127,7 +127,13 @@ class PlannerModule(L.LightningModule):
 
     # --- optimisation
     def configure_optimizers(self):
-        opt = torch.optim.AdamW(self.model.parameters(), lr=self.cfg.lr, weight_decay=self.cfg.weight_decay)
+        params = list(self.model.parameters())
+        # The fused kernel exists for CPU and CUDA tensors; the for-loop default costs a tenth of a
+        # tiny-preset CPU step (22 ms of about 200; fused: 3 ms). Lightning cannot clip the gradients
+        # of a fused optimizer under mixed precision (it unscales inside), so those runs keep the loop.
+        fused = (self.cfg.fused_optimizer and self.cfg.precision == "32-true"
+                 and all(p.device.type in ("cpu", "cuda") for p in params))
+        opt = torch.optim.AdamW(params, lr=self.cfg.lr, weight_decay=self.cfg.weight_decay, fused=fused or None)
         # LambdaLR's state_dict holds only plain numbers (a lambda is not saved), so checkpoints
         # stay weights_only-loadable; MultiStepLR would pickle a Counter.
         cfg = self.cfg

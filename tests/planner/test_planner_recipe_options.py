@@ -1,0 +1,131 @@
+"""The training-recipe options of the network (off in ``paper``) against what their docstrings promise."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import pytest
+import torch
+
+from gradcurriculum.config import load_config
+from gradcurriculum.experiments.grid import GRID_PRESETS, LEARNING_RECIPE
+from gradcurriculum.planner import build_model
+from gradcurriculum.planner.config import PRESETS, PlannerConfig, get_preset
+from gradcurriculum.planner.encoders import HistoryEncoder, PolylineEncoder
+from gradcurriculum.planner.planning_head import PlanningHead
+from gradcurriculum.scenario.contract import DT_S, NEIGHBOR_PAST_CHANNELS, NUM_PAST
+from gradcurriculum.training.module import cosine_factor
+
+
+def test_paper_preset_and_grid_leave_every_recipe_option_off():
+    defaults = PlannerConfig()
+    paper = PRESETS["paper"]
+    for name in ("input_normalization", "prediction_anchor", "curvature_output_scale", "accel_output_scale"):
+        assert getattr(paper, name) == getattr(defaults, name)
+    assert (paper.input_normalization, paper.prediction_anchor) == (False, "position")
+    assert paper.curvature_output_scale == 1.0 and paper.dropout == 0.1
+    recipe_keys = {o.split("=")[0] for o in LEARNING_RECIPE}
+    assert not recipe_keys & {o.split("=")[0] for o in GRID_PRESETS["paper"]["train"]}
+    cfg = load_config("paper", ["data=d", "out=o"])
+    assert (cfg.lr_schedule, cfg.plan_loss_weight, cfg.grad_clip, cfg.warmup_steps) == ("step", 1.0, 5.0, 0)
+
+
+def test_learning_recipe_parses_for_the_cpu_presets():
+    for preset in ("demo", "cpu"):
+        cfg = load_config("paper", [*GRID_PRESETS[preset]["train"], "data=d", "out=o"])
+        assert cfg.lr_schedule == "cosine" and cfg.plan_loss_weight == 3.0
+        assert cfg.planner_overrides["prediction_anchor"] == "constant_velocity"
+
+
+def test_input_normalization_divides_each_channel_by_its_documented_scale():
+    torch.manual_seed(0)
+    norm = HistoryEncoder(NEIGHBOR_PAST_CHANNELS, 8, 1, normalize=True)
+    raw = HistoryEncoder(NEIGHBOR_PAST_CHANNELS, 8, 1, normalize=False)
+    raw.load_state_dict(norm.state_dict())
+    history = torch.randn(3, NUM_PAST, len(NEIGHBOR_PAST_CHANNELS)) * 30
+    # x, y / 20 m; vx, vy / 10 m/s; length, width / 5 m; heading, yaw rate and the one-hot unscaled
+    divisors = torch.tensor([20.0, 20.0, 1.0, 10.0, 10.0, 1.0, 5.0, 5.0, 1.0, 1.0, 1.0])
+    torch.testing.assert_close(norm(history), raw(history / divisors))
+
+    cfg = dataclasses.replace(get_preset("tiny"), dropout=0.0)
+    poly_norm = PolylineEncoder(("x", "y", "heading"), 20, dataclasses.replace(cfg, input_normalization=True))
+    poly_raw = PolylineEncoder(("x", "y", "heading"), 20, cfg)
+    poly_raw.load_state_dict(poly_norm.state_dict())
+    points, valid = torch.randn(2, 3, 20, 3) * 40, torch.rand(2, 3, 20) > 0.3
+    out_norm, valid_norm = poly_norm(points, valid)
+    out_raw, _ = poly_raw(points / torch.tensor([20.0, 20.0, 1.0]), valid)
+    torch.testing.assert_close(out_norm, out_raw)
+
+
+def test_constant_velocity_anchor_starts_every_mode_at_position_plus_velocity_times_t(batch):
+    torch.manual_seed(0)
+    model = build_model("tiny", prediction_anchor="constant_velocity").eval()
+    for head in [model.decoder.level0.head, *(lv.head for lv in model.decoder.levels)]:
+        torch.nn.init.zeros_(head.trajectory[-1].weight)  # the head's own offset is then exactly zero
+    with torch.no_grad():
+        out = model(batch)
+    A = model.config.num_agents
+    t = DT_S * torch.arange(1, model.config.horizon + 1)
+    now = batch.neighbors_past[:, : A - 1, -1]  # (B, n, 11)
+    expected = now[:, :, None, :2] + now[:, :, None, 3:5] * t[:, None]  # (B, n, T, 2)
+    valid = batch.neighbors_valid[:, : A - 1]
+    for trajectories in out.trajectories:  # (B, A, M, T, 4)
+        for m in range(model.config.modes):
+            torch.testing.assert_close(trajectories[:, 1:, m, :, :2][valid], expected[valid], rtol=1e-5, atol=1e-4)
+        ego_now = batch.ego_past[:, -1]
+        ego_expected = ego_now[:, None, 3:5] * t[:, None]  # the ego sits at the origin
+        torch.testing.assert_close(trajectories[:, 0, 0, :, :2], ego_expected, rtol=1e-5, atol=1e-4)
+
+
+def test_position_anchor_is_the_paper_present_position(batch):
+    torch.manual_seed(0)
+    model = build_model("tiny").eval()
+    for head in [model.decoder.level0.head, *(lv.head for lv in model.decoder.levels)]:
+        torch.nn.init.zeros_(head.trajectory[-1].weight)
+        torch.nn.init.zeros_(head.trajectory[-1].bias)
+    with torch.no_grad():
+        out = model(batch)
+    valid = batch.neighbors_valid[:, : model.config.num_predicted]
+    here = batch.neighbors_past[:, : model.config.num_predicted, -1, :2]  # (B, n, 2)
+    got = out.trajectories[0][:, 1:, 0, -1, :2]  # the last step equals the present position
+    torch.testing.assert_close(got[valid], here[valid])
+
+
+def test_curvature_output_scale_is_the_unit_of_one_output():
+    torch.manual_seed(0)
+    base = dataclasses.replace(get_preset("tiny"), dropout=0.0)
+    scaled = PlanningHead(dataclasses.replace(base, curvature_output_scale=0.01, accel_output_scale=0.5)).eval()
+    raw = PlanningHead(base).eval()
+    raw.load_state_dict(scaled.state_dict())
+    with torch.no_grad():  # the same network with its last layer's rows multiplied by the units
+        last = raw.controls[-1]
+        unit = torch.tensor([0.5, 0.01]).repeat(base.horizon)  # rows alternate acceleration, curvature
+        last.weight.mul_(unit[:, None])
+        last.bias.mul_(unit)
+    content, route = torch.randn(2, base.modes, base.d_model), torch.randn(2, 10, 50, 3)
+    route_valid = torch.ones(2, 10, 50, dtype=torch.bool)
+    state = torch.tensor([[0.0, 0.0, 0.0, 8.0], [0.0, 0.0, 0.0, 3.0]])
+    plan_s, controls_s = scaled(content, route, route_valid, state)
+    plan_r, controls_r = raw(content, route, route_valid, state)
+    torch.testing.assert_close(controls_s, controls_r)
+    torch.testing.assert_close(plan_s, plan_r)
+
+
+def test_cosine_schedule_warms_up_linearly_then_decays_to_its_floor():
+    cfg = load_config("paper", ["data=d", "out=o", "lr_schedule=cosine", "warmup_steps=4", "min_lr_ratio=0.1"])
+    total = 14
+    assert [cosine_factor(cfg, s, total) for s in range(4)] == [0.25, 0.5, 0.75, 1.0]
+    assert cosine_factor(cfg, 4, total) == pytest.approx(1.0)
+    assert cosine_factor(cfg, 9, total) == pytest.approx(0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * 0.5)))
+    assert cosine_factor(cfg, 14, total) == pytest.approx(0.1)
+    assert cosine_factor(cfg, 40, total) == pytest.approx(0.1)  # past the end it stays at the floor
+
+
+def test_bad_recipe_values_are_refused_with_their_key():
+    from gradcurriculum.config import ConfigError
+
+    with pytest.raises(ConfigError, match="plan_loss_weight"):
+        load_config("paper", ["data=d", "out=o", "plan_loss_weight=0"])
+    with pytest.raises(ConfigError, match="prediction_anchor"):
+        load_config("paper", ["data=d", "out=o", "planner_overrides.prediction_anchor=lane"])
