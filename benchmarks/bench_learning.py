@@ -16,7 +16,6 @@ Prints a table and writes benchmarks/results/learning.json and learning.png.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import time
