@@ -64,25 +64,31 @@ def curve_of(run_dir: Path, num_train: int, batches_limit: int | None, batch_siz
     return rows
 
 
-def figure(curves: dict[str, list[dict]], baselines: dict[str, dict], path: Path) -> None:
+def figure(curves: dict[str, list[dict]], stores: dict[str, str], baselines: dict[str, dict], path: Path) -> None:
+    """One row of (planADE, predADE) panels per store; that store's baselines as dashed lines."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, metric, label in ((axes[0], "plan_ade", "planADE [m]"), (axes[1], "pred_ade_top", "predADE, top mode [m]")):
-        for preset, rows in curves.items():
-            ax.plot([r["scenario_passes"] for r in rows], [r[metric] for r in rows], marker="o", label=preset)
-        for (name, m), style in zip(baselines.items(), (":", "--", "-."), strict=False):
-            if metric == "plan_ade" or name == "constant_velocity":
-                shown = "per-neighbour constant velocity" if metric != "plan_ade" else name.replace("_", " ")
-                ax.axhline(m[metric], color="grey", ls=style, lw=1, label=f"baseline: {shown}")
-        ax.set_xscale("log")
-        ax.set_xlabel("training scenario-passes")
-        ax.set_ylabel(f"validation {label}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+    roots = list(dict.fromkeys(stores.values()))
+    fig, axes = plt.subplots(len(roots), 2, figsize=(10, 3.8 * len(roots)), squeeze=False)
+    for row, root in zip(axes, roots, strict=True):
+        panels = ((row[0], "plan_ade", "planADE [m]"), (row[1], "pred_ade_top", "predADE, top mode [m]"))
+        for ax, metric, label in panels:
+            for preset, rows in curves.items():
+                if stores[preset] == root:
+                    ax.plot([r["scenario_passes"] for r in rows], [r[metric] for r in rows], marker="o", label=preset)
+            for (name, m), style in zip(baselines[root].items(), (":", "--", "-."), strict=False):
+                if metric == "plan_ade" or name == "constant_velocity":
+                    shown = name.replace("_", " ") if metric == "plan_ade" else "per-neighbour constant velocity"
+                    ax.axhline(m[metric], color="grey", ls=style, lw=1, label=f"baseline: {shown}")
+            ax.set_xscale("log")
+            ax.set_xlabel("training scenario-passes")
+            ax.set_ylabel(f"validation {label}")
+            ax.set_title(root, fontsize=8)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130)
@@ -91,7 +97,7 @@ def figure(curves: dict[str, list[dict]], baselines: dict[str, dict], path: Path
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--data", required=True, help="scenario store with train and val splits")
+    p.add_argument("--data", help="scenario store (train + val) for the presets trained here")
     p.add_argument("--presets", default="tiny,cpu", help="comma-separated planner presets: tiny, cpu, paper")
     p.add_argument("--epochs", nargs="*", default=[], help="PRESET=N overrides of the epochs")
     p.add_argument("--limit", nargs="*", default=[], help="PRESET=N training batches per epoch (short runs)")
@@ -108,10 +114,8 @@ def main() -> None:
     from gradcurriculum.training.evaluate import evaluate_baselines
 
     torch.set_num_threads(args.threads)
-    store = ScenarioStore(args.data)
-    num_train = len(store.rows("train"))
     epochs, limits, given = parse_pairs(args.epochs), parse_pairs(args.limit), parse_pairs(args.from_run)
-    curves, configs = {}, {}
+    curves, configs, stores = {}, {}, {}
     for preset in [s for s in args.presets.split(",") if s] + [k for k in given if k not in args.presets]:
         if preset in given:
             run_dir = Path(given[preset])
@@ -119,6 +123,8 @@ def main() -> None:
 
             cfg = config_from_yaml((run_dir / "config.yaml").read_text(), str(run_dir / "config.yaml"))
         else:
+            if not args.data:
+                raise SystemExit("--data is required for presets trained here")
             run_dir = Path(args.runs) / preset
             cfg = load_config("paper", [*train_overrides(preset, epochs.get(preset), limits.get(preset)),
                                         f"data={args.data}", f"out={run_dir}", "progress_bar=false"])
@@ -126,26 +132,28 @@ def main() -> None:
             train(cfg)
             print(f"{preset}: trained in {time.time() - t0:.0f} s -> {run_dir}", flush=True)
         limit = int(cfg.limit_train_batches) if cfg.limit_train_batches > 1 else None
+        num_train = len(ScenarioStore(cfg.data).rows(cfg.train_split))
         curves[preset] = curve_of(run_dir, num_train, limit, cfg.batch_size)
-        configs[preset] = {"run_dir": str(run_dir), "preset": cfg.preset, "epochs": cfg.epochs,
+        stores[preset] = str(cfg.data)
+        configs[preset] = {"run_dir": str(run_dir), "data": str(cfg.data), "num_train": num_train,
+                           "preset": cfg.preset, "epochs": cfg.epochs,
                            "batch_size": cfg.batch_size, "lr": cfg.lr, "lr_schedule": cfg.lr_schedule}
 
-    baselines, _info = evaluate_baselines(store)
-    print(f"\nvalidation split of {args.data}: {len(store.rows('val'))} scenarios; {num_train} training")
+    baselines = {root: evaluate_baselines(ScenarioStore(root))[0] for root in dict.fromkeys(stores.values())}
     print(f"{'preset':<8} {'epoch':>5} {'passes':>8} {'wall [s]':>9} {'planADE':>8} {'predADE top':>11}")
     for preset, rows in curves.items():
         for r in rows:
             print(f"{preset:<8} {r['epoch']:>5} {r['scenario_passes']:>8} {r['wall_s']:>9.0f} "
                   f"{r['plan_ade']:>8.3f} {r['pred_ade_top']:>11.3f}")
-    for name, m in baselines.items():
-        print(f"baseline {name:<22} planADE {m['plan_ade']:.3f}  predADE top {m['pred_ade_top']:.3f} "
-              "(per-neighbour constant velocity)")
+    for root, table in baselines.items():
+        for name, m in table.items():
+            print(f"{root}: baseline {name:<22} planADE {m['plan_ade']:.3f}  predADE top {m['pred_ade_top']:.3f}")
 
     RESULTS.mkdir(parents=True, exist_ok=True)
-    figure(curves, baselines, RESULTS / "learning.png")
-    out = {"data": args.data, "num_train": num_train, "curves": curves, "configs": configs,
-           "baselines": {k: {m: v[m] for m in ("plan_ade", "plan_fde", "pred_ade_top", "pred_ade_release")}
-                         for k, v in baselines.items()},
+    figure(curves, stores, baselines, RESULTS / "learning.png")
+    keep = ("plan_ade", "plan_fde", "pred_ade_top", "pred_ade_release")
+    out = {"curves": curves, "configs": configs,
+           "baselines": {root: {k: {m: v[m] for m in keep} for k, v in t.items()} for root, t in baselines.items()},
            "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "threads": args.threads,
                        "load_avg": os.getloadavg()}}
     from gradcurriculum.io import write_json_atomic

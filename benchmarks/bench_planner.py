@@ -31,15 +31,16 @@ from gradcurriculum.planner.testing import random_batch
 RESULTS = Path(__file__).resolve().parent / "results" / "planner.json"
 
 
-def make_step(model, batch, forward):
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01)
+def make_step(model, batch, forward, fused: bool = False, clip: float = 5.0):
+    """One timed training step: forward, loss, backward, clip, AdamW (fused or torch's CPU default)."""
+    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4, weight_decay=0.01, fused=fused or None)
 
     def step() -> float:
         start = time.perf_counter()
         loss = batch_loss(forward(batch), batch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
         optimizer.step()
         return time.perf_counter() - start
 

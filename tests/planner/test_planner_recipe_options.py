@@ -129,3 +129,18 @@ def test_bad_recipe_values_are_refused_with_their_key():
         load_config("paper", ["data=d", "out=o", "plan_loss_weight=0"])
     with pytest.raises(ConfigError, match="prediction_anchor"):
         load_config("paper", ["data=d", "out=o", "planner_overrides.prediction_anchor=lane"])
+
+
+def test_prediction_output_scale_is_the_unit_of_the_mean_offsets():
+    from gradcurriculum.planner.decoders import GaussianHead
+
+    torch.manual_seed(0)
+    base = dataclasses.replace(get_preset("tiny"), dropout=0.0)
+    scaled, raw = GaussianHead(dataclasses.replace(base, prediction_output_scale=0.1)), GaussianHead(base)
+    raw.load_state_dict(scaled.state_dict())
+    with torch.no_grad():  # rows alternate mu_x, mu_y, log sigma_x, log sigma_y per step
+        unit = torch.tensor([0.1, 0.1, 1.0, 1.0]).repeat(base.horizon)
+        raw.trajectory[-1].weight.mul_(unit[:, None])
+        raw.trajectory[-1].bias.mul_(unit)
+    content, anchor = torch.randn(2, 3, base.modes, base.d_model), torch.randn(2, 3, base.horizon, 2)
+    torch.testing.assert_close(scaled(content, anchor)[0], raw(content, anchor)[0])

@@ -42,6 +42,7 @@ class PlannerConfig:
     input_normalization: bool = False  # divide inputs by fixed per-channel scales (encoders.INPUT_SCALES)
     curvature_output_scale: float = 1.0  # curvature [1/m] per unit of the planning MLP's output (see planning_head)
     accel_output_scale: float = 1.0  # acceleration [m/s^2] per unit of the planning MLP's output
+    prediction_output_scale: float = 1.0  # metres per unit of the Gaussian head's mean offsets (1 = raw, paper)
     prediction_anchor: str = "position"  # position: modes regress offsets from the present position |
     #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t)
 
@@ -53,8 +54,8 @@ class PlannerConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.levels < 0:
             raise ValueError(f"levels must be >= 0, got {self.levels}")
-        if self.curvature_output_scale <= 0 or self.accel_output_scale <= 0:
-            raise ValueError("curvature_output_scale and accel_output_scale must be > 0")
+        if min(self.curvature_output_scale, self.accel_output_scale, self.prediction_output_scale) <= 0:
+            raise ValueError("curvature_output_scale, accel_output_scale and prediction_output_scale must be > 0")
         if self.prediction_anchor not in PREDICTION_ANCHORS:
             raise ValueError(f"prediction_anchor must be one of {PREDICTION_ANCHORS}, got {self.prediction_anchor!r}")
         if not 0.0 <= self.dropout < 1.0:

@@ -40,6 +40,11 @@ class GaussianHead(nn.Module):
             nn.Linear(cfg.traj_hidden, cfg.horizon * 4),
         )
         self.score = mlp(cfg.d_model, cfg.score_hidden, 1, act=nn.ELU)
+        # Metres per unit of the mean offsets: below 1, one optimizer step moves a prediction less
+        # (as the planning head's curvature unit). The log sigmas stay raw.
+        self.register_buffer("output_scale", torch.tensor([cfg.prediction_output_scale] * 2 + [1.0, 1.0]),
+                             persistent=False)
+        self.scaled = cfg.prediction_output_scale != 1.0
         if cfg.prediction_anchor == "constant_velocity":
             # Start every mode at the anchor (as the planning head starts near constant velocity):
             # random offsets of the default init put the top-scored mode metres off the anchor.
@@ -54,6 +59,8 @@ class GaussianHead(nn.Module):
         """
         B, A, M, _ = content.shape
         out = self.trajectory(content).view(B, A, M, self.horizon, 4)  # (B, A, M, T, 4)
+        if self.scaled:
+            out = out * self.output_scale.to(out.dtype)
         offset = torch.cat([anchor_xy, torch.zeros_like(anchor_xy)], dim=-1)  # (B, A, T, 4): sigmas untouched
         return out + offset[:, :, None], self.score(content).squeeze(-1)
 

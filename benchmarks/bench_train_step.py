@@ -1,0 +1,73 @@
+"""Training-step throughput per preset: the paper's step against the CPU learning recipe's step.
+
+    python benchmarks/bench_train_step.py                 # tiny, cpu, paper; batch 16; 1 torch thread
+    python benchmarks/bench_train_step.py --presets tiny --threads 2 --iters 20
+
+before = what every preset trained with until the recipe: dropout 0.1, AdamW's for-loop kernel
+(torch's CPU default). after = the ``demo`` / ``cpu`` grid recipe: dropout 0 (on a CPU the
+dropout masks' random draws are about a fifth of a tiny-preset step), AdamW's fused kernel.
+Both take forward + per-scenario loss + backward + clip + AdamW on the same real-shaped random
+batch, and are timed step by step in alternation, so a change in machine load hits both alike.
+Medians are reported; the ratio of the medians is the speed-up. Prints a table and writes
+benchmarks/results/train_step.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import statistics
+from pathlib import Path
+
+import torch
+
+from bench_planner import make_step  # benchmarks/ is the script's directory
+from gradcurriculum.planner import build_model
+from gradcurriculum.planner.testing import random_batch
+
+RESULTS = Path(__file__).resolve().parent / "results" / "train_step.json"
+VARIANTS = {"before": {"dropout": 0.1, "fused": False}, "after": {"dropout": 0.0, "fused": True}}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", default="tiny,cpu,paper")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--iters", type=int, default=10)
+    p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1)
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    batch = random_batch(args.batch_size, seed=0)
+    rows = []
+    for preset in args.presets.split(","):
+        iters = max(3, args.iters // 3) if preset == "paper" else args.iters
+        steps = {}
+        for k, v in VARIANTS.items():
+            torch.manual_seed(0)
+            model = build_model(preset, dropout=v["dropout"]).train()
+            steps[k] = make_step(model, batch, model, fused=v["fused"], clip=1.0)
+        times = {k: [] for k in steps}
+        for i in range(args.warmup + iters):
+            for k, step in steps.items():
+                t = step()
+                if i >= args.warmup:
+                    times[k].append(t)
+        med = {k: statistics.median(v) for k, v in times.items()}
+        row = {"preset": preset, "batch_size": args.batch_size, "iters": iters,
+               **{f"{k}_scenarios_per_s": args.batch_size / med[k] for k in med},
+               "speedup": med["before"] / med["after"]}
+        rows.append(row)
+        print(f"{preset:<6} before {row['before_scenarios_per_s']:6.1f} scen/s   after "
+              f"{row['after_scenarios_per_s']:6.1f} scen/s   x{row['speedup']:.2f}", flush=True)
+    from gradcurriculum.io import write_json_atomic
+
+    write_json_atomic(RESULTS, {"rows": rows, "variants": VARIANTS, "threads": args.threads,
+                                "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+                                            "processor": platform.processor(), "load_avg": os.getloadavg()}})
+    print(f"wrote {RESULTS}")
+
+
+if __name__ == "__main__":
+    main()
