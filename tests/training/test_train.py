@@ -50,8 +50,9 @@ def table(store_dir, value_of_row):
     return {store.scenario_ids[r]: value_of_row(i) for i, r in enumerate(rows)}
 
 
-def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, store_dir, tmp_path):
-    cfg = make_cfg()
+@pytest.mark.parametrize("plan_weight", [1.0, 3.0])
+def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, store_dir, tmp_path, plan_weight):
+    cfg = make_cfg(f"plan_loss_weight={plan_weight}")
     ones = TableWeighting(table(store_dir, lambda i: 1.0))
     train(cfg, ones)
 
@@ -72,7 +73,8 @@ def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, 
         order = rows[epoch_order(len(rows), cfg.seed, epoch)]
         for i in range(0, len(order), cfg.batch_size):
             batch = store.batch(order[i : i + cfg.batch_size])
-            loss = per_scenario_loss(model(batch), batch).total.mean()
+            terms = per_scenario_loss(model(batch), batch)
+            loss = (terms.total + (plan_weight - 1.0) * terms.planning).mean()  # the documented weighting
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
