@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from gradcurriculum.scenario.contract import DT_S, NUM_FUTURE, NUM_PAST, NUM_PREDICTED
+from gradcurriculum.scenario.features import wrap_angle
 
 Arrays = Mapping[str, np.ndarray]  # contract field name -> (B, ...) array
 
@@ -36,10 +37,6 @@ MAX_ACCEL_MPS2 = 5.0  # [m/s^2] clip of the measured acceleration (noisy on reco
 MAX_YAW_RATE_RPS = 1.0  # [rad/s] clip of the measured yaw rate
 YAW_RATE_WINDOW = 5  # past frames the yaw rate is averaged over (0.5 s)
 MIN_MOVING_SPEED_MPS = 0.1  # below this the constant-velocity heading is the present heading
-
-
-def _wrap(angle: np.ndarray) -> np.ndarray:
-    return (angle + np.pi) % (2 * np.pi) - np.pi
 
 
 # --- planners that need no fitting -----------------------------------------------------------
@@ -61,7 +58,7 @@ def constant_velocity_plan(arrays: Arrays) -> np.ndarray:
 def present_yaw_rate(ego_past: np.ndarray) -> np.ndarray:
     """(B,) [rad/s] mean yaw rate over the last ``YAW_RATE_WINDOW`` past frames, clipped."""
     h = np.asarray(ego_past[..., 2], dtype=np.float64)  # (B, Tp) headings in the present frame
-    rate = _wrap(h[:, -1] - h[:, -1 - YAW_RATE_WINDOW]) / (YAW_RATE_WINDOW * DT_S)
+    rate = wrap_angle(h[:, -1] - h[:, -1 - YAW_RATE_WINDOW]) / (YAW_RATE_WINDOW * DT_S)
     return np.clip(rate, -MAX_YAW_RATE_RPS, MAX_YAW_RATE_RPS)
 
 
@@ -92,7 +89,7 @@ def constant_acceleration_plan(arrays: Arrays) -> np.ndarray:
     out = np.empty((len(now), NUM_FUTURE, 3))
     out[..., 0] = np.cumsum(chord * np.cos(mid), axis=-1)
     out[..., 1] = np.cumsum(chord * np.sin(mid), axis=-1)
-    out[..., 2] = _wrap(yaw[:, 1:])
+    out[..., 2] = wrap_angle(yaw[:, 1:])
     return out
 
 
@@ -142,7 +139,7 @@ def ridge_features(arrays: Arrays) -> np.ndarray:
 def _residual_target(arrays: Arrays) -> np.ndarray:
     """(B, T * 3): ego future minus the constant-velocity plan (yaw difference wrapped)."""
     diff = np.asarray(arrays["ego_future"], dtype=np.float64) - constant_velocity_plan(arrays)  # (B, T, 3)
-    diff[..., 2] = _wrap(diff[..., 2])
+    diff[..., 2] = wrap_angle(diff[..., 2])
     return diff.reshape(len(diff), -1)
 
 
@@ -172,7 +169,7 @@ class RidgeModel:
         z = (ridge_features(arrays) - self.mean) / self.scale  # (B, F)
         residual = (_mm(z, self.weights) + self.intercept).reshape(-1, NUM_FUTURE, 3)  # (B, T, 3)
         plan = constant_velocity_plan(arrays) + residual
-        plan[..., 2] = _wrap(plan[..., 2])
+        plan[..., 2] = wrap_angle(plan[..., 2])
         return plan
 
     def save(self, path: str | Path) -> Path:
@@ -333,15 +330,14 @@ def _fit_cv(X: np.ndarray, Y: np.ndarray, lams: np.ndarray, folds: int, seed: in
 class BaselineSpec:
     name: str
     doc: str  # one line, shown beside the numbers
-    needs_fit: bool
 
 
 BASELINES: dict[str, BaselineSpec] = {
-    "constant_velocity": BaselineSpec("constant_velocity", "present velocity held for 8 s (straight line)", False),
+    "constant_velocity": BaselineSpec("constant_velocity", "present velocity held for 8 s (straight line)"),
     "constant_acceleration": BaselineSpec(
-        "constant_acceleration", "present speed, acceleration and yaw rate held (unicycle)", False),
+        "constant_acceleration", "present speed, acceleration and yaw rate held (unicycle)"),
     "ridge": BaselineSpec(
-        "ridge", "ridge regression of the residual over constant velocity, lambda by 5-fold CV on train", True),
+        "ridge", "ridge regression of the residual over constant velocity, lambda by 5-fold CV on train"),
 }
 
 
