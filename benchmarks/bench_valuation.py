@@ -47,8 +47,9 @@ def make_store(root: Path, n_train: int, n_val: int, seed: int = 0) -> ScenarioS
     items = []
     for i in range(n_train + n_val):
         split = "train" if i < n_train else "val"
+        token = f"{i:016x}"
         items.append((random_sample(rng), {"scenario_id": f"bench_{i:06d}", "source": "bench", "map_name": "bench",
-                                           "scenario_type": "random", "split": split, "token": f"{i:016x}"}))
+                                           "scenario_type": "random", "split": split, "token": token, "group": token}))
     return ScenarioStore(write_store(root, items))
 
 

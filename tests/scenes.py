@@ -68,7 +68,7 @@ def make_items(n: int, seed: int = 0, split: str = "train"):
         token = f"{seed:04x}{i:012x}"
         items.append((extract_features(scene), {
             "scenario_id": f"test-map_{token}", "source": "test", "map_name": "test-map",
-            "scenario_type": ["a", "b"][i % 2], "split": split, "token": token,
+            "scenario_type": ["a", "b"][i % 2], "split": split, "token": token, "group": token,
         }))
     return items
 

@@ -98,6 +98,11 @@ MANIFEST_COLUMNS = {
     "scenario_type": "string",  # nuPlan scenario tag or synthetic family
     "split": "string",  # train | val | test
     "token": "string",  # the source's own id (16 hex for nuPlan-like data)
+    # Scenarios that share recorded time (windows of one log or scene) share a group, so a split
+    # by group never puts overlapping windows on both sides (leakage). nuPlan: the log name;
+    # ScenarioNet: the source scenario; AV2: the scenario id; synthetic: the road network;
+    # GameFormer .npz: the file (the cache records no log).
+    "group": "string",
 }
 SPLITS = ("train", "val", "test")
 

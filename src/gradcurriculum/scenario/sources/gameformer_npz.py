@@ -88,6 +88,7 @@ def read_npz(path: str | Path, split: str = "train") -> tuple[dict[str, np.ndarr
         "scenario_type": "unknown",  # the release's cache does not record the scenario type
         "split": split,
         "token": meta_values["token"],
+        "group": path.stem,  # the release cache records no log, so each file is its own group
     }
     return sample, meta
 

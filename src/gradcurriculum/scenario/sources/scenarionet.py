@@ -355,6 +355,7 @@ def read_scenarionet(
             "scenario_type": str(md.get("scenario_type") or "unknown"),
             "split": split,
             "token": _token(sid, start),
+            "group": sid,  # windows of one source scenario overlap in time
             "source_scenario_id": sid,
             "window_start_s": start,
             "source_rate_hz": rate,

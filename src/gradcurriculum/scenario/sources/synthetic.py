@@ -93,7 +93,7 @@ def _block(task: tuple[int, str, int, list[str]]) -> list[tuple[dict[str, np.nda
         token = scenario_token(seed, split, start + k)
         name = ro.spec.net.name
         meta = {"scenario_id": f"{name}_{token}", "source": SOURCE, "map_name": name,
-                "scenario_type": family, "split": split, "token": token}
+                "scenario_type": family, "split": split, "token": token, "group": name}
         out.append((extract_features(ro.scene), meta))
     return out
 

@@ -168,6 +168,7 @@ def scenario_meta(log: NuPlanLog, info: SceneInfo, scenario_type: str, ego_pose_
         "scenario_type": scenario_type,
         "split": split,
         "token": info.token,
+        "group": log.name,  # scenarios of one log share the drive
         "log_name": log.name,
         "present_token": info.present_token,
         "timestamp_us": int(log.frame_ts[info.tag_frame]),
