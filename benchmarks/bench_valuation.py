@@ -117,9 +117,9 @@ def bench_metadata(root: Path, n: int, repeats: int) -> dict:
     store = ScenarioStore(synthesize_store(root, train=n, val=0, seed=0, workers=2, progress=False))
     out = {"scenarios": n, "mean_valid_agents": float(np.asarray(store.arrays["neighbors_valid"]).sum(1).mean())}
     interaction_features(store, progress=False)  # page cache and allocator warm-up
-    for workers in (1, 2):
-        t, _ = best_of(lambda w=workers: interaction_features(store, workers=w, progress=False), repeats)
-        out[f"workers_{workers}_scn_per_s"] = n / t
+    for threads in (1, 2):
+        t, _ = best_of(lambda w=threads: interaction_features(store, threads=w, progress=False), repeats)
+        out[f"threads_{threads}_scn_per_s"] = n / t
     return out
 
 
@@ -157,7 +157,7 @@ def main() -> None:
     for r in result["presets"]:
         print(" | ".join(f"{r.get(c):.3g}" if isinstance(r.get(c), float) else str(r.get(c)) for c in cols))
     m = result["metadata"]
-    print(f"\nmetadata: {m['workers_1_scn_per_s']:.0f} scenarios/s on 1 thread, {m['workers_2_scn_per_s']:.0f} on 2 "
+    print(f"\nmetadata: {m['threads_1_scn_per_s']:.0f} scenarios/s on 1 thread, {m['threads_2_scn_per_s']:.0f} on 2 "
           f"({m['scenarios']} simulated scenarios, {m['mean_valid_agents']:.1f} valid agents each; goal >= 10,000/s); "
           f"load average {result['machine']['load_average_before']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)

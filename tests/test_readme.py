@@ -22,3 +22,18 @@ def test_ci_runs_the_readme_test_command():
 def test_both_commands_install_cpu_torch_first():
     for cmd in _readme_commands()[:2]:
         assert cmd.index("pip install torch==2.13.0") < cmd.index('pip install -e ".[test]"')
+
+
+def test_every_verb_in_the_pipeline_table_exists():
+    """Each `gradcurriculum VERB [SUB]` of the README's table answers --help (a renamed verb fails here)."""
+    from typer.testing import CliRunner
+
+    from gradcurriculum.cli import app
+
+    text = (ROOT / "README.md").read_text()
+    verbs = set(re.findall(r"`gradcurriculum ((?:data|model|score|experiment) [a-z0-9-]+|[a-z-]+)", text))
+    verbs |= {f"data {v}" for v in re.findall(r"`data ([a-z0-9-]+) ", text)}
+    assert {"data split", "data merge", "data filter", "train", "report"} <= verbs
+    for verb in sorted(verbs):
+        result = CliRunner().invoke(app, [*verb.split(), "--help"])
+        assert result.exit_code == 0, f"README names `gradcurriculum {verb}`, which fails: {result.output}"

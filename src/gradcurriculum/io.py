@@ -1,4 +1,20 @@
-"""Atomic file and directory writes: nothing the user has is lost or left half-written."""
+"""Atomic file and directory writes: nothing the user has is lost or left half-written.
+
+The one rule for everything the package writes:
+
+- derived outputs (figures, tables, GIFs, reports, score files, JSON summaries) are written to a
+  temporary name beside the target and renamed into place, replacing what was there whole, so re-running
+  ``demo``, ``report`` or any verb that writes them keeps working and an interrupted run leaves the old
+  file (or nothing), never half of one;
+- stores (and other directories a user built with a long run) are built in a temporary directory beside
+  the target and published whole with ``publish_dir``, and replace an existing non-empty directory only
+  with ``--overwrite`` (``temp_dir_beside(..., overwrite=...)`` enforces it).
+
+Helpers: ``write_bytes_atomic`` / ``write_text_atomic`` / ``write_json_atomic`` for bytes and text,
+``write_table_atomic`` for a DataFrame (parquet or csv by suffix), ``save_figure_atomic`` for a matplotlib
+figure, ``atomic_path`` for any writer that wants a path of its own (e.g. an animation writer), and
+``temp_dir_beside`` + ``publish_dir`` for directories.
+"""
 
 from __future__ import annotations
 
@@ -6,6 +22,8 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 
@@ -67,3 +85,40 @@ def write_text_atomic(path: str | Path, text: str) -> Path:
 
 def write_json_atomic(path: str | Path, obj) -> Path:
     return write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
+@contextmanager
+def atomic_path(path: str | Path) -> Iterator[Path]:
+    """Yield a temporary path beside ``path`` (same suffix, so writers that infer the format from it work);
+    on a clean exit it is renamed to ``path``, on an error it is removed and ``path`` is left as it was."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def write_table_atomic(df, path: str | Path) -> Path:
+    """Write a DataFrame to ``path`` as parquet (``.parquet``) or csv (anything else, without the index)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        if path.suffix == ".parquet":
+            df.to_parquet(tmp, index=False)
+        else:
+            df.to_csv(tmp, index=False)
+    return path
+
+
+def save_figure_atomic(fig, path: str | Path, **savefig_kwargs) -> Path:
+    """``fig.savefig(path, **savefig_kwargs)`` through a temporary file (format from the suffix)."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, **savefig_kwargs)
+    return path

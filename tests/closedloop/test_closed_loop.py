@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -232,3 +234,101 @@ def test_baseline_planners_from_the_cli(store, tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     out = CliRunner().invoke(app, [*base, "--planner", "ridge", "--ckpt", str(tmp_path / "bad.npz")])
     assert out.exit_code == 2 and "bad.npz: unreadable ridge baseline file" in out.output
+
+
+# ---------------------------------------------------------------- boundaries
+@pytest.mark.parametrize("planner", ["expert", "constant-velocity", "constant-acceleration"])
+def test_reference_planners_refuse_a_checkpoint_they_would_ignore(store, tmp_path, planner):
+    from typer.testing import CliRunner
+
+    from gradcurriculum.cli import app
+
+    ckpt = tmp_path / "some.ckpt"
+    ckpt.write_bytes(b"whatever")
+    out = CliRunner().invoke(app, ["evaluate-closed-loop", "--data", str(store), "--planner", planner,
+                                   "--ckpt", str(ckpt), "--limit", "1", "--horizon", "1", "--json"])
+    assert out.exit_code == 2, out.output
+    assert f"--ckpt {ckpt} is not used by --planner {planner}" in out.output
+    with pytest.raises(ClosedLoopError, match=f"planner '{planner}' is built from nothing"):
+        evaluate_closed_loop(ckpt, store, planner=planner, limit=1, horizon_s=1.0, progress=False)
+
+
+@pytest.mark.parametrize("args, option", [
+    (["--horizon", "0"], "--horizon"), (["--horizon", "-2"], "--horizon"), (["--limit", "0"], "--limit"),
+    (["--workers", "0"], "--workers"), (["--replan-every", "0"], "--replan-every"), (["--split", "tset"], "--split"),
+])
+def test_out_of_range_options_are_refused_by_the_cli(store, args, option):
+    from typer.testing import CliRunner
+
+    from gradcurriculum.cli import app
+
+    out = CliRunner().invoke(app, ["evaluate-closed-loop", "--data", str(store), "--planner", "expert",
+                                   "--limit", "1", "--horizon", "1", *args])
+    assert out.exit_code == 2 and f"Invalid value for '{option}'" in out.output, out.output
+
+
+def test_rows_file_is_whole_or_absent(store, tmp_path, monkeypatch):
+    from typer.testing import CliRunner
+
+    from gradcurriculum.cli import app
+
+    base = ["evaluate-closed-loop", "--data", str(store), "--planner", "expert", "--limit", "2", "--horizon", "1",
+            "--json"]
+    out = CliRunner().invoke(app, [*base, "--rows", str(tmp_path / "rows.parquet")])
+    assert out.exit_code == 0, out.output
+    rows = pd.read_parquet(tmp_path / "rows.parquet")
+    assert len(rows) == 2 and set(rows["scenario_id"]) == set(ScenarioStore(store).scenario_ids[
+        ScenarioStore(store).rows("val")[:2]])
+    target = tmp_path / "rows.csv"
+    target.write_text("old rows\n")
+
+    def half_written(self, path, *args, **kwargs):
+        Path(path).write_text("scenario_id,sco")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(pd.DataFrame, "to_csv", half_written)
+    out = CliRunner().invoke(app, [*base, "--rows", str(target)])
+    assert out.exit_code == 2 and f"--rows {target}: cannot write" in out.output, out.output
+    assert target.read_text() == "old rows\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rows.csv", "rows.parquet"], "no temporary file left"
+
+
+def test_gif_is_whole_or_absent(tmp_path, monkeypatch):
+    from matplotlib.animation import PillowWriter
+
+    ro, _ = _one(slow_lead_spec, ConstantVelocityPlanner(), horizon=3.0)
+    gif = tmp_path / "run.gif"
+    gif.write_bytes(b"GIF89a an older, complete animation")
+    old = gif.read_bytes()
+
+    def half_a_gif(self):
+        Path(self.outfile).write_bytes(b"GIF89a half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(PillowWriter, "finish", half_a_gif)
+    with pytest.raises(OSError):
+        animate_rollout(ro, gif, every=10)
+    assert gif.read_bytes() == old
+    assert [p.name for p in tmp_path.iterdir()] == ["run.gif"], "no temporary file left"
+    monkeypatch.undo()
+    assert animate_rollout(ro, gif, every=10) == gif and gif.read_bytes()[:6] == b"GIF89a" and gif.read_bytes() != old
+
+
+def test_progress_switch_reaches_the_library(store, monkeypatch):
+    from typer.testing import CliRunner
+
+    import gradcurriculum.closedloop as closedloop
+    from gradcurriculum.cli import app
+    from gradcurriculum.closedloop.evaluate import ClosedLoopResult
+
+    seen = []
+
+    def fake(ckpt, data, **kwargs):
+        seen.append(kwargs["progress"])
+        return ClosedLoopResult(pd.DataFrame(), {"cls_nr": 1.0}, {})
+
+    monkeypatch.setattr(closedloop, "evaluate_closed_loop", fake)
+    base = ["evaluate-closed-loop", "--data", str(store), "--planner", "expert"]
+    for extra in (["--json"], ["--json", "--progress"], [], ["--no-progress"]):
+        assert CliRunner().invoke(app, [*base, *extra]).exit_code == 0
+    assert seen == [False, True, True, False], "on by default, off with --json unless asked for"

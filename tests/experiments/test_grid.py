@@ -79,16 +79,22 @@ def test_tracin_directions_are_mirrored(finished):
     assert w["tracin_proponents"]["w_mean"] + w["tracin_opponents"]["w_mean"] == pytest.approx(4.0)
 
 
-def test_rerun_is_idempotent_and_fast(finished):
+def test_rerun_is_idempotent_and_recomputes_nothing(finished):
+    """Deterministic, not timed: every run reports skipped, and no file a run, a score or the
+    baselines wrote is touched (mtimes in ns)."""
     cfg, result = finished
-    ckpt = run_dir_of(result.out, "hybrid", 2) / "best.ckpt"
-    kept = [ckpt, result.out / "baselines" / "metrics.json", result.out / "baselines" / "ridge.npz"]
+    kept = [result.out / "baselines" / "metrics.json", result.out / "baselines" / "ridge.npz",
+            *sorted((result.out / "scores").glob("*.parquet"))]
+    for m in cfg.methods:
+        for s in cfg.seeds:
+            run = run_dir_of(result.out, m, s)
+            kept += [run / "best.ckpt", run / "metrics.jsonl", run / "DONE", *sorted(run.glob("checkpoints/*.ckpt"))]
     before = [p.stat().st_mtime_ns for p in kept]
-    t0 = time.time()
     again = run_grid(cfg)
-    assert {o.status for o in again.outcomes} == {"skipped"}
-    assert [p.stat().st_mtime_ns for p in kept] == before, "runs and baselines are reused, not recomputed"
-    assert time.time() - t0 < 30
+    assert sorted((o.method, o.seed, o.status) for o in again.outcomes) == \
+        sorted((m, s, "skipped") for m in cfg.methods for s in cfg.seeds)
+    assert all(o.wall_s == 0.0 for o in again.outcomes), "a skipped run does no work"
+    assert [p.stat().st_mtime_ns for p in kept] == before, "runs, scores and baselines are reused, not recomputed"
     pd.testing.assert_frame_equal(again.results, result.results)
     pd.testing.assert_frame_equal(again.baselines, result.baselines)
 

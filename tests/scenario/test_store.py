@@ -8,12 +8,15 @@ import torch
 
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.contract import FIELDS
+from gradcurriculum.scenario.info import store_info
 from gradcurriculum.scenario.store import (
+    CONTENT_HASH_VERSION,
     FORMAT_VERSION,
     ScenarioDataset,
     ScenarioStore,
     StoreError,
     StoreWriter,
+    content_hash,
     write_store,
 )
 from scenes import make_items
@@ -123,3 +126,37 @@ def test_schema_records_shapes_and_hash(small_store):
     assert json.loads((other / "schema.json").read_text())["content_hash"] == schema["content_hash"]
     third = write_store(path.parent / "third", make_items(12, seed=3) + make_items(4, seed=2, split="val"))
     assert json.loads((third / "schema.json").read_text())["content_hash"] != schema["content_hash"]
+
+
+def test_content_hash_covers_the_split(small_store):
+    path, _ = small_store
+    resplit = make_items(12, seed=1) + make_items(4, seed=2, split="val")
+    resplit[0][1]["split"] = "val"  # same ids, same bytes, one row moved to val
+    other = write_store(path.parent / "resplit", resplit)
+    assert ScenarioStore(other).content_hash != ScenarioStore(path).content_hash
+    assert ScenarioStore(path).schema["content_hash_version"] == CONTENT_HASH_VERSION
+
+
+def test_v1_hash_of_older_stores_still_verifies(small_store):
+    """A store written before the hash covered the split carries a v1 hash and no content_hash_version."""
+    path, _ = small_store
+    store = ScenarioStore(path)
+    v1 = content_hash(path, store.manifest, version=1)
+    assert v1 != store.content_hash
+    schema = json.loads((path / "schema.json").read_text())
+    schema["content_hash"] = v1
+    del schema["content_hash_version"]
+    (path / "schema.json").write_text(json.dumps(schema))
+    assert store_info(ScenarioStore(path), verify=True)["content_hash_verified"] is True
+
+
+def test_failed_close_removes_the_temporary_directory(tmp_path, monkeypatch):
+    import gradcurriculum.scenario.store as store_mod
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(store_mod, "content_hash", boom)
+    with pytest.raises(OSError, match="disk full"):
+        write_store(tmp_path / "s", make_items(2))
+    assert list(tmp_path.iterdir()) == []

@@ -240,7 +240,7 @@ def test_store_that_does_not_fit_the_preset(make_cfg, monkeypatch):
     from gradcurriculum.planner.config import PRESETS
 
     monkeypatch.setitem(PRESETS, "tiny_h40", dataclasses.replace(PRESETS["tiny"], horizon=40))
-    with pytest.raises(StoreError, match="plans 40"):
+    with pytest.raises(StoreError, match="planner horizon 40 steps vs 80 steps in field ego_future"):
         train(make_cfg("preset=tiny_h40"))
 
 

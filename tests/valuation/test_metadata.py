@@ -157,7 +157,7 @@ def test_chunking_does_not_change_features(small_store):
     store = ScenarioStore(small_store[0])
     a = interaction_features(store, chunk_rows=3, progress=False)
     b = interaction_features(store, chunk_rows=1024, progress=False)
-    threaded = interaction_features(store, chunk_rows=2, workers=2, progress=False)
+    threaded = interaction_features(store, chunk_rows=2, threads=2, progress=False)
     rows = np.array([5, 1, 9])  # a non-contiguous gather as well
     c = interaction_features(store, rows, progress=False)
     pd.testing.assert_frame_equal(a, b)

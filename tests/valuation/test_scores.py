@@ -15,7 +15,6 @@ from gradcurriculum.valuation.scores import (
     load_scores,
     make_table,
     min_max,
-    read_scores,
     write_scores,
 )
 
@@ -62,12 +61,7 @@ def test_nan_and_constant_scores(tmp_path, store):
         table_for(ids, [1.0, 1.0, 1.0])
     uniform = make_table(ids, [1.0, 1.0, 1.0], {"method": "x"}, constant="uniform")
     assert uniform.frame["score_norm"].tolist() == [0.5] * 3 and "uniform" in uniform.meta["normalisation"]
-    # a NaN written by someone else is caught on read
-    import pandas as pd
-
-    pd.DataFrame({"scenario_id": ids, "score": [1.0, np.nan, 3.0]}).to_parquet(tmp_path / "nan.parquet")
-    with pytest.raises(ScoreError, match="1 NaN"):
-        read_scores(tmp_path / "nan.parquet")
+    # a NaN written by someone else is caught on read: tests/valuation/test_bad_scores.py
     with pytest.raises(ScoreError, match="duplicate"):
         table_for(["a", "a", "b"], [1.0, 2.0, 3.0])
     assert min_max(np.array([2.0, 4.0])).tolist() == [0.0, 1.0]

@@ -1,4 +1,8 @@
-"""TracIn engines agree with the loop reference, captum, checkpoint weighting, sign, shards, bad input."""
+"""TracIn engines agree with the loop reference, captum, checkpoint weighting, sign, shards, bad input.
+
+Agreement is the README's claim, checked here: ``jvp`` and ``vmap`` match ``loop``, and all three
+match captum's TracInCP, to a max relative error of ``AGREE_REL`` (float32 maths; measured 1e-7 to 1e-6).
+"""
 
 from __future__ import annotations
 
@@ -10,8 +14,11 @@ from gradcurriculum.valuation.checkpoints import SchemaMismatchError, load_check
 from gradcurriculum.valuation.scores import ScoreError
 from gradcurriculum.valuation.tracin import merge_shards, score_tracin, tracin_at_checkpoint
 
+AGREE_REL = 1e-5
+
 
 def rel_err(a, b) -> float:
+    """Max relative error: the largest absolute difference over the largest absolute reference value."""
     return float(np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(np.asarray(b)).max())
 
 
@@ -24,7 +31,7 @@ def loop_scores(vstore, ckpts):
 def test_fast_engines_match_loop_tiny(vstore, ckpts, loop_scores, engine):
     t = score_tracin(vstore, ckpts[:1], engine=engine, batch_size=4, progress=False)
     assert list(t.ids) == list(loop_scores.ids)
-    assert rel_err(t.frame["score"], loop_scores.frame["score"]) <= 1e-4
+    assert rel_err(t.frame["score"], loop_scores.frame["score"]) <= AGREE_REL
     assert t.meta["engine"] == engine and t.meta["method"] == "tracin"
 
 
@@ -37,14 +44,14 @@ def test_fast_engines_match_loop_cpu_preset(vstore, engine):
     rows, val = vstore.rows("train")[:4], vstore.rows("val")
     ref, _ = tracin_at_checkpoint(model, vstore, rows, val, "loop", progress=False)
     got, _ = tracin_at_checkpoint(model, vstore, rows, val, engine, batch_size=4, progress=False)
-    assert rel_err(got, ref) <= 1e-4
+    assert rel_err(got, ref) <= AGREE_REL
 
 
 def test_head_subset_is_labelled_and_matches_loop(vstore, ckpts):
     a = score_tracin(vstore, ckpts[:1], engine="jvp", params="head", progress=False)
     b = score_tracin(vstore, ckpts[:1], engine="loop", params="head", progress=False)
     assert a.meta["method"] == "tracin-head" and "APPROXIMATION" in a.meta["params_note"]
-    assert rel_err(a.frame["score"], b.frame["score"]) <= 1e-4
+    assert rel_err(a.frame["score"], b.frame["score"]) <= AGREE_REL
 
 
 def test_multi_checkpoint_weighting(vstore, ckpts, loop_scores):
@@ -58,7 +65,7 @@ def test_multi_checkpoint_weighting(vstore, ckpts, loop_scores):
     uni = score_tracin(vstore, ckpts, engine="jvp", progress=False, weighting="uniform")
     assert rel_err(uni.frame["score"], single_a.frame["score"] + single_b.frame["score"]) <= 1e-5
     # Single checkpoint weighted by its lr = 0.5 x the unweighted score.
-    assert rel_err(loop_scores.frame["score"], 0.5 * single_a.frame["score"]) <= 1e-4
+    assert rel_err(loop_scores.frame["score"], 0.5 * single_a.frame["score"]) <= AGREE_REL
 
 
 def test_sign_duplicate_in_validation_is_top_proponent(vstore, ckpts):
@@ -117,8 +124,11 @@ def test_checkpoint_not_matching_data_schema(tmp_path, vstore):
 
 
 def test_captum_tracincp_agrees(tmp_path):
-    """Our engines against captum's TracInCP on a small MLP with three checkpoints."""
-    captum_influence = pytest.importorskip("captum.influence")
+    """Our engines against captum's TracInCP on a small MLP with three checkpoints.
+
+    captum is a test dependency: imported, not skipped, so the README's claim cannot pass unchecked.
+    """
+    import captum.influence as captum_influence
     from torch import nn
     from torch.utils.data import TensorDataset
 
@@ -155,4 +165,4 @@ def test_captum_tracincp_agrees(tmp_path):
             obj = module_objective(model, loss, forward=lambda b: (b["x"],))
             g_val, _ = mean_gradient(obj, [{"x": xv[:3], "y": yv[:3]}, {"x": xv[3:], "y": yv[3:]}])
             total += lr * all_dots(obj, g_val, iter([{"x": x[:7], "y": y[:7]}, {"x": x[7:], "y": y[7:]}]), engine)
-        assert rel_err(total, expected) <= 1e-5, engine
+        assert rel_err(total, expected) <= AGREE_REL, engine

@@ -16,3 +16,12 @@ def fail(message: str) -> NoReturn:
 
 def echo_json(obj) -> None:
     typer.echo(json.dumps(obj, indent=2, default=str))
+
+
+def check_split(value: str | None) -> str | None:
+    """Typer callback: ``--split`` must be one of the contract's splits (``scenario.contract.SPLITS``)."""
+    from gradcurriculum.scenario.contract import SPLITS
+
+    if value is not None and value not in SPLITS:
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(SPLITS)}")
+    return value

@@ -1,4 +1,4 @@
-"""``gradcurriculum data ...``: create, import, export and inspect scenario stores."""
+"""``gradcurriculum data ...``: create, import, split, merge, filter, export and inspect scenario stores."""
 
 from __future__ import annotations
 
@@ -7,28 +7,78 @@ from pathlib import Path
 import typer
 
 from gradcurriculum.cli._common import echo_json, fail
+from gradcurriculum.scenario.contract import SPLITS
+from gradcurriculum.scenario.splits import SPLIT_BY, SplitError
 
-app = typer.Typer(help="Create, import, export and inspect scenario stores.", no_args_is_help=True)
+app = typer.Typer(help="Create, import, split, merge, filter, export and inspect stores.", no_args_is_help=True)
+
+
+# Option checks done by the CLI itself (a usage error, exit 2, before any work starts).
+def _split_choice(value: str | None) -> str | None:
+    if value is not None and value not in SPLITS:
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(SPLITS)}")
+    return value
+
+
+def _by_choice(value: str) -> str:
+    if value not in SPLIT_BY:
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(SPLIT_BY)}")
+    return value
+
+
+def _open_unit(value: float | None) -> float | None:
+    if value is not None and not 0.0 < value < 1.0:
+        raise typer.BadParameter(f"{value} is not in the open interval (0, 1)")
+    return value
+
+
+WORKERS = typer.Option(2, "--workers", min=1, help="Worker processes.")
+OVERWRITE = typer.Option(False, "--overwrite", help="Replace an existing store (only once the new one is complete).")
+PROGRESS = typer.Option(True, "--progress/--no-progress", help="Show a progress bar.")
+VAL_FRACTION = typer.Option(
+    None, "--val-fraction", callback=_open_unit,
+    help="Split by group into train and val, val holding at least this share of the scenarios (0 < F < 1).",
+)
+BY = typer.Option(
+    "group", "--by", callback=_by_choice,
+    help="What --val-fraction groups by: group (= log = scene: the manifest's group column), map, none.",
+)
+SPLIT_SEED = typer.Option(0, "--split-seed", help="Seed of the group shuffle of --val-fraction.")
+SOURCE_SPLIT = typer.Option(
+    None, "--split", callback=_split_choice, help="Split written to every row (train | val | test; default train)."
+)
+
+
+def _split_spec(val_fraction: float | None, by: str, seed: int, split: str | None, split_flag: str = "--split"):
+    """The SplitSpec of ``--val-fraction`` (None without it); refuses it together with ``--split``."""
+    from gradcurriculum.scenario.splits import SplitSpec
+
+    if val_fraction is None:
+        return None
+    if split is not None:
+        fail(f"--val-fraction and {split_flag} are exclusive: --val-fraction assigns train and val itself")
+    return SplitSpec(val_fraction, by, seed)
 
 
 @app.command("synth")
 def data_synth(
     out: Path = typer.Option(..., "--out", help="Store directory to create."),
-    train: int = typer.Option(5148, help="Number of training scenarios (nuPlan-mini size by default)."),
-    val: int = typer.Option(1286, help="Number of validation scenarios."),
+    train: int = typer.Option(5148, min=0, help="Number of training scenarios (nuPlan-mini size by default)."),
+    val: int = typer.Option(1286, min=0, help="Number of validation scenarios."),
     seed: int = typer.Option(0, help="Seed; the same seed gives byte-identical stores."),
     mix: str = typer.Option(
         None, help="Scenario-family shares, e.g. 'cut_in=0.3,following_lane_with_lead=0.7' (default: nuPlan-like)."
     ),
-    workers: int = typer.Option(2, help="Worker processes."),
-    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+    workers: int = WORKERS,
+    overwrite: bool = OVERWRITE,
+    progress: bool = PROGRESS,
 ) -> None:
     """Simulate scenarios with the embedded traffic simulator and write them to a store."""
     from gradcurriculum.scenario.sources import synthetic
 
     try:
         mix_shares = synthetic.parse_mix(mix) if mix else None
-        path = synthetic.synthesize_store(out, train, val, seed, mix_shares, workers, overwrite)
+        path = synthetic.synthesize_store(out, train, val, seed, mix_shares, workers, overwrite, progress=progress)
     except (ValueError, FileExistsError) as e:
         fail(str(e))
     typer.echo(f"wrote {train} train + {val} val scenarios to {path}")
@@ -40,7 +90,7 @@ def data_info(
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
     verify: bool = typer.Option(False, help="Recompute the content hash from the field files."),
 ) -> None:
-    """Counts by split and scenario type, validity statistics and the content hash."""
+    """Counts by split and scenario type, groups, extra manifest columns, validity statistics and the content hash."""
     from gradcurriculum.scenario.info import store_info
     from gradcurriculum.scenario.store import ScenarioStore, StoreError
 
@@ -53,6 +103,10 @@ def data_info(
         return
     typer.echo(f"{info['path']}: {info['num_scenarios']} scenarios (format v{info['format_version']})")
     typer.echo("split counts: " + ", ".join(f"{k}={v}" for k, v in info["by_split"].items()))
+    typer.echo(f"groups: {info['num_groups']}")
+    typer.echo("extra manifest columns: " + (", ".join(info["extra_columns"]) or "none"))
+    for note in info["notes"]:
+        typer.echo(f"note: {note}")
     splits = list(info["by_type"])
     types = sorted({t for s in splits for t in info["by_type"][s]})
     typer.echo(f"\n{'scenario_type':<58}" + "".join(f"{s:>8}" for s in splits))
@@ -66,21 +120,100 @@ def data_info(
         typer.echo(f"verified: {info['content_hash_verified']}")
 
 
+@app.command("split")
+def data_split(
+    store_dir: Path = typer.Argument(..., help="A store directory."),
+    out: Path = typer.Option(..., "--out", help="Store directory to create (may be STORE itself with --overwrite)."),
+    val_fraction: float = typer.Option(
+        ..., "--val-fraction", callback=_open_unit, help="Val holds at least this share of the scenarios (0 < F < 1)."
+    ),
+    by: str = typer.Option(
+        "group", "--by", callback=_by_choice,
+        help="group (= log = scene: the manifest's group column, so windows of one log stay on one side), map, none.",
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the group shuffle."),
+    overwrite: bool = OVERWRITE,
+) -> None:
+    """Copy a store with a new train/val split by group (fields and other columns unchanged; a new content hash)."""
+    from gradcurriculum.scenario.ops import split_store
+    from gradcurriculum.scenario.splits import SplitSpec
+    from gradcurriculum.scenario.store import StoreError
+
+    try:
+        path = split_store(store_dir, out, SplitSpec(val_fraction, by, seed), overwrite)
+    except (StoreError, FileExistsError) as e:
+        fail(str(e))
+    _echo_counts(path)
+
+
+@app.command("merge")
+def data_merge(
+    stores: list[Path] = typer.Argument(..., help="Two or more store directories (same fields, unique ids)."),
+    out: Path = typer.Option(..., "--out", help="Store directory to create."),
+    overwrite: bool = OVERWRITE,
+) -> None:
+    """Concatenate stores; the manifest column merged_from records each row's input store."""
+    from gradcurriculum.scenario.ops import merge_stores
+    from gradcurriculum.scenario.store import StoreError
+
+    try:
+        path = merge_stores(stores, out, overwrite)
+    except (StoreError, FileExistsError) as e:
+        fail(str(e))
+    _echo_counts(path)
+
+
+@app.command("filter")
+def data_filter(
+    store_dir: Path = typer.Argument(..., help="A store directory."),
+    out: Path = typer.Option(..., "--out", help="Store directory to create."),
+    types: str = typer.Option(None, "--types", help="Comma-separated scenario types to keep."),
+    split: str = typer.Option(None, "--split", callback=_split_choice, help="Keep one split (train | val | test)."),
+    limit: int = typer.Option(None, "--limit", min=1, help="At most the first N matching scenarios (store order)."),
+    overwrite: bool = OVERWRITE,
+) -> None:
+    """Write a subset of a store (in store order)."""
+    from gradcurriculum.scenario.ops import filter_store
+    from gradcurriculum.scenario.store import StoreError
+
+    wanted = [t.strip() for t in types.split(",") if t.strip()] if types else None
+    try:
+        path = filter_store(store_dir, out, wanted, split, limit, overwrite)
+    except (StoreError, FileExistsError) as e:
+        fail(str(e))
+    _echo_counts(path)
+
+
+def _echo_counts(path: Path) -> None:
+    from gradcurriculum.scenario.store import ScenarioStore
+
+    store = ScenarioStore(path)
+    counts = store.manifest["split"].value_counts().sort_index().to_dict()
+    typer.echo(f"wrote {len(store)} scenarios to {path} (" + ", ".join(f"{k}={v}" for k, v in counts.items()) + ")")
+
+
 @app.command("import-npz")
 def data_import_npz(
     src_dir: Path = typer.Argument(..., help="Directory of GameFormer-Planner .npz files."),
     out: Path = typer.Option(..., "--out", help="Store directory to create."),
     split_from_subdirs: bool = typer.Option(False, help="Subdirectories (train/, val/) name the split."),
+    val_fraction: float = VAL_FRACTION,
+    by: str = BY,
+    split_seed: int = SPLIT_SEED,
     skip_invalid: bool = typer.Option(False, help="Skip bad files (each one is reported) instead of stopping."),
-    workers: int = typer.Option(2, help="Worker processes."),
-    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+    workers: int = WORKERS,
+    overwrite: bool = OVERWRITE,
+    progress: bool = PROGRESS,
 ) -> None:
     """Import a GameFormer-Planner .npz cache (lossless; masks derived from the release's zeros)."""
     from gradcurriculum.scenario.sources.gameformer_npz import NpzError, import_npz_dir
 
+    spec = _split_spec(val_fraction, by, split_seed, "subdirs" if split_from_subdirs else None,
+                       "--split-from-subdirs")
     try:
-        report = import_npz_dir(src_dir, out, split_from_subdirs, skip_invalid, workers, overwrite)
-    except (NpzError, FileNotFoundError, FileExistsError) as e:
+        report = import_npz_dir(src_dir, out, split_from_subdirs=split_from_subdirs, skip_invalid=skip_invalid,
+                                workers=workers, overwrite=overwrite, progress=progress, split_spec=spec)
+    except (NpzError, SplitError, FileNotFoundError, FileExistsError) as e:
         fail(str(e))
     for msg in report.skipped:
         typer.secho(f"skipped: {msg}", fg=typer.colors.YELLOW, err=True)
@@ -108,19 +241,33 @@ def data_export_npz(
 def data_show(
     store_dir: Path = typer.Argument(..., help="A store directory."),
     scenario_id: str = typer.Option(None, "--id", help="scenario_id to draw (default: the first row)."),
-    out: Path = typer.Option(..., "--out", help="Image file (.png or .pdf)."),
+    out: Path = typer.Option(..., "--out", help="Image file (.png, .pdf, .svg, ...; the suffix picks the format)."),
 ) -> None:
-    """Draw one scenario: lanes (coloured by light), crosswalks, route, ego and agents past/future."""
+    """Draw one scenario: lanes (coloured by light), crosswalks, route, ego and agents past/future.
+
+    The image is drawn into a temporary file beside ``--out`` and renamed into place, so a
+    failed draw leaves no half image and keeps the previous one.
+    """
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    from gradcurriculum.io import atomic_path
     from gradcurriculum.scenario.plot import save_scenario_figure
     from gradcurriculum.scenario.store import ScenarioStore, StoreError
 
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if out.suffix.lstrip(".").lower() not in formats:
+        fail(f"{out}: unknown image suffix {out.suffix!r}; expected one of {', '.join(sorted(formats))}")
     try:
         store = ScenarioStore(store_dir)
         row = 0 if scenario_id is None else int(store.row_of([scenario_id])[0])
     except (StoreError, KeyError) as e:
         fail(str(e.args[0]) if isinstance(e, KeyError) else str(e))
+    if len(store) == 0:
+        fail(f"{store.root}: the store holds no scenario to draw")
     meta = store.manifest.iloc[row]
-    save_scenario_figure(store.sample(row), out, f"{meta['scenario_id']} ({meta['scenario_type']}, {meta['split']})")
+    with atomic_path(out) as tmp:
+        title = f"{meta['scenario_id']} ({meta['scenario_type']}, {meta['split']})"
+        save_scenario_figure(store.sample(row), tmp, title)
     typer.echo(f"wrote {out}")
 
 
@@ -129,17 +276,25 @@ def data_import_scenarionet(
     src_dir: Path = typer.Argument(..., help="ScenarioNet database folder (scenario pickles)."),
     out: Path = typer.Option(..., "--out", help="Store directory to create."),
     stride: float = typer.Option(None, help="Seconds between window starts (default: one window per scenario)."),
-    split: str = typer.Option("train", help="Split written to the manifest."),
+    split: str = SOURCE_SPLIT,
+    val_fraction: float = VAL_FRACTION,
+    by: str = BY,
+    split_seed: int = SPLIT_SEED,
     skip_invalid: bool = typer.Option(False, help="Skip bad files (each one is reported) instead of stopping."),
-    workers: int = typer.Option(2, help="Worker processes."),
-    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+    workers: int = WORKERS,
+    overwrite: bool = OVERWRITE,
+    progress: bool = PROGRESS,
 ) -> None:
     """Import ScenarioNet / MetaDrive scenarios (restricted unpickler; 2 s + 8 s windows at 10 Hz)."""
     from gradcurriculum.scenario.sources.scenarionet import ScenarioNetError, import_scenarionet_dir
 
+    spec = _split_spec(val_fraction, by, split_seed, split)
     try:
-        report = import_scenarionet_dir(src_dir, out, stride, split, skip_invalid, workers, overwrite)
-    except (ScenarioNetError, FileNotFoundError, FileExistsError) as e:
+        report = import_scenarionet_dir(
+            src_dir, out, stride_s=stride, split=split or "train", skip_invalid=skip_invalid, workers=workers,
+            overwrite=overwrite, progress=progress, split_spec=spec,
+        )
+    except (ScenarioNetError, SplitError, FileNotFoundError, FileExistsError) as e:
         fail(str(e))
     _report_source_import(report, out)
 
@@ -148,17 +303,23 @@ def data_import_scenarionet(
 def data_import_av2(
     src_dir: Path = typer.Argument(..., help="Root holding Argoverse 2 motion-forecasting scenario directories."),
     out: Path = typer.Option(..., "--out", help="Store directory to create."),
-    split: str = typer.Option("train", help="Split written to the manifest."),
+    split: str = SOURCE_SPLIT,
+    val_fraction: float = VAL_FRACTION,
+    by: str = BY,
+    split_seed: int = SPLIT_SEED,
     skip_invalid: bool = typer.Option(False, help="Skip bad scenarios (each one is reported) instead of stopping."),
-    workers: int = typer.Option(2, help="Worker processes."),
-    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+    workers: int = WORKERS,
+    overwrite: bool = OVERWRITE,
+    progress: bool = PROGRESS,
 ) -> None:
     """Import Argoverse 2 motion-forecasting scenarios (present at step 29: 2 s history + 8 s future)."""
     from gradcurriculum.scenario.sources.argoverse2 import Av2Error, import_av2_dir
 
+    spec = _split_spec(val_fraction, by, split_seed, split)
     try:
-        report = import_av2_dir(src_dir, out, split, skip_invalid, workers, overwrite)
-    except (Av2Error, FileNotFoundError, FileExistsError) as e:
+        report = import_av2_dir(src_dir, out, split=split or "train", skip_invalid=skip_invalid, workers=workers,
+                                overwrite=overwrite, progress=progress, split_spec=spec)
+    except (Av2Error, SplitError, FileNotFoundError, FileExistsError) as e:
         fail(str(e))
     _report_source_import(report, out)
 
@@ -179,30 +340,38 @@ def data_import_nuplan(
         "gameformer14", "--types", help="gameformer14 | all (every tagged type) | comma-separated tags ('unknown' "
         "adds untagged anchors)."
     ),
-    per_type: int = typer.Option(None, "--per-type", help="At most N per type (equispaced unless --shuffle)."),
-    limit: int = typer.Option(None, "--limit", help="At most N scenarios in total ('unknown' dropped first)."),
-    min_spacing: float = typer.Option(None, "--min-spacing", help="[s] Min. time between anchors (type, log)."),
+    per_type: int = typer.Option(None, "--per-type", min=1, help="At most N per type (equispaced unless --shuffle)."),
+    limit: int = typer.Option(None, "--limit", min=1, help="At most N scenarios in total ('unknown' dropped first)."),
+    min_spacing: float = typer.Option(None, "--min-spacing", min=0.0,
+                                     help="[s] Min. time between anchors (type, log)."),
     shuffle: bool = typer.Option(False, "--shuffle", help="Sample randomly (seeded) instead of equispaced."),
     seed: int = typer.Option(0, "--seed", help="Seed for --shuffle."),
-    workers: int = typer.Option(2, "--workers", help="Worker processes (logs are converted in parallel)."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Worker processes (logs are converted in parallel)."),
     skip_invalid: bool = typer.Option(False, "--skip-invalid", help="Skip bad logs/maps/scenarios (each reported)."),
     npz_out: Path = typer.Option(None, "--npz-out", help="Also write GameFormer-Planner .npz files here."),
     map_version: str = typer.Option("nuplan-maps-v1.0", "--map-version", help="Maps metadata (<root>/<name>.json)."),
-    split: str = typer.Option("train", "--split", help="Split recorded in the manifest."),
+    split: str = SOURCE_SPLIT,
+    val_fraction: float = VAL_FRACTION,
+    by: str = typer.Option(
+        "group", "--by", callback=_by_choice, help="What --val-fraction groups by: group (= log), map, none."
+    ),
+    split_seed: int = SPLIT_SEED,
     keep_invalid_goals: bool = typer.Option(False, "--keep-invalid-goals", help="Keep scenes without a goal pose."),
     backend: str = typer.Option("local", "--backend", help="local (process pool) or ray (one task per log)."),
     address: str = typer.Option(None, "--address", help="Ray cluster address (default: a local Ray instance)."),
-    overwrite: bool = typer.Option(False, help="Replace an existing store (only once the new one is complete)."),
+    overwrite: bool = OVERWRITE,
+    progress: bool = PROGRESS,
 ) -> None:
     """Convert nuPlan logs (.db) + maps (.gpkg) into a store, GameFormer features (devkit scenario selection)."""
     from gradcurriculum.scenario.sources.nuplan import import_nuplan
 
+    spec = _split_spec(val_fraction, by, split_seed, split)
     try:
         report = import_nuplan(
             db, maps, out, types=types, per_type=per_type, limit=limit, min_spacing_s=min_spacing, shuffle=shuffle,
             seed=seed, remove_invalid_goals=not keep_invalid_goals, workers=workers, skip_invalid=skip_invalid,
-            npz_out=npz_out, overwrite=overwrite, map_version=map_version, split=split, backend=backend,
-            address=address,
+            npz_out=npz_out, overwrite=overwrite, map_version=map_version, split=split or "train", backend=backend,
+            address=address, progress=progress, split_spec=spec,
         )
     except (ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
         fail(str(e))

@@ -8,6 +8,16 @@ import typer
 
 from gradcurriculum.cli._common import fail
 
+EXIT_RUNS_FAILED = 1  # the verb ran, but some runs (or the baselines) failed; 2 stays "bad input"
+PROGRESS = typer.Option(None, "--progress/--no-progress",
+                        help="Progress bars on stderr (default: the grid's progress key, on).")
+
+
+def _fail_runs(message: str):
+    """Print ``error: message`` on stderr and exit 1: the work ran, but not all of it succeeded."""
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(code=EXIT_RUNS_FAILED)
+
 experiment_app = typer.Typer(help="Run and inspect grids of methods x seeds.", no_args_is_help=True)
 app = typer.Typer()  # top-level verbs (stats, report, demo), merged into the main app
 
@@ -22,14 +32,16 @@ def experiment_run(
     seeds: str = typer.Option(None, help="Comma-separated seeds (default 3407,42,2024)."),
     backend: str = typer.Option("local", help="local (process pool) or ray."),
     address: str = typer.Option(None, help="Ray cluster address (default: start a local Ray instance)."),
+    progress: bool = PROGRESS,
 ) -> None:
     """Train every method x seed (idempotent: DONE runs are skipped, others resume) and write results.parquet.
 
     Extra key=value arguments override grid fields (max_parallel=2, e_warm=2, tracin_engine=loop, ...);
     with the prefix train. they override training fields of every run (train.epochs=5, train.lr=3e-4).
+    Exits 1 when any run (or the baselines) failed, naming each with its error; 2 on bad input.
     """
     from gradcurriculum.config import ConfigError
-    from gradcurriculum.experiments.grid import GridError, load_grid_config, run_grid
+    from gradcurriculum.experiments.grid import GridError, GridRunError, load_grid_config, run_grid
 
     overrides = [f"data={data}", f"out={out}", f"backend={backend}", *ctx.args]
     if methods:
@@ -38,21 +50,38 @@ def experiment_run(
         overrides.append(f"seeds=[{seeds}]")
     if address:
         overrides.append(f"address={address}")
+    if progress is not None:
+        overrides.append(f"progress={str(progress).lower()}")  # last: the flag wins over a progress= key
     try:
         result = run_grid(load_grid_config(preset, overrides))
+    except GridRunError as e:
+        _fail_runs(str(e))
     except (ConfigError, GridError) as e:
         fail(str(e))
     _print_grid_result(result)
+    _exit_on_failures(result)
+
+
+def _exit_on_failures(result) -> None:
+    """Exit 1 with a one-line summary when any run or the baselines failed (each was printed above)."""
+    problems = [f"{len(result.failed)} of {len(result.outcomes)} runs failed"] if result.failed else []
+    if result.baselines_error:
+        problems.append("the baselines failed")
+    if problems:
+        _fail_runs(" and ".join(problems) + f" (tracebacks in their FAILED files under {result.out})")
 
 
 def _print_grid_result(result) -> None:
+    from gradcurriculum.experiments.grid import BASELINES_DIR, run_dir_of
+
     counts = {}
     for o in result.outcomes:
         counts[o.status] = counts.get(o.status, 0) + 1
     typer.echo(f"grid {result.out}: " + ", ".join(f"{v} {k}" for k, v in sorted(counts.items()))
                + f" in {result.wall_s:.0f} s")
     for o in result.failed:
-        typer.secho(f"failed: {o.method} seed={o.seed}: {o.error}", fg=typer.colors.RED, err=True)
+        typer.secho(f"failed: method={o.method} seed={o.seed}: {o.error} "
+                    f"({run_dir_of(result.out, o.method, o.seed) / 'FAILED'})", fg=typer.colors.RED, err=True)
     if len(result.results):
         table = result.results.pivot_table(index="method", columns="metric", values="value", aggfunc="mean")
         typer.echo("\nmean over seeds (best-validation-loss epoch):\n" + table.round(3).to_string())
@@ -60,7 +89,8 @@ def _print_grid_result(result) -> None:
         table = result.baselines.pivot_table(index="baseline", columns="metric", values="value", aggfunc="first")
         typer.echo("\nreference planners (baselines, not methods):\n" + table.round(3).to_string())
     if result.baselines_error:
-        typer.secho(f"baselines failed: {result.baselines_error}", fg=typer.colors.RED, err=True)
+        typer.secho(f"failed: baselines: {result.baselines_error} ({result.out / BASELINES_DIR / 'FAILED'})",
+                    fg=typer.colors.RED, err=True)
 
 
 @experiment_app.command("status")
@@ -105,7 +135,10 @@ def stats(
     for w in out["warnings"]:
         typer.secho(f"warning: {w}", fg=typer.colors.YELLOW, err=True)
     if json_out:
-        write_json_atomic(json_out, out)
+        try:
+            write_json_atomic(json_out, out)  # whole or absent: a failed write leaves the previous file
+        except OSError as e:
+            fail(f"--json {json_out}: cannot write ({e.strerror or e})")
 
 
 @app.command("report")
@@ -127,11 +160,24 @@ def report(
 @app.command("demo")
 def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Directory for the data, the runs and the report."),
-    workers: int = typer.Option(2, help="Processes for data generation and concurrent runs."),
+    workers: int = typer.Option(2, min=1, help="Processes for data generation and concurrent runs."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars on stderr."),
 ) -> None:
-    """The main job: simulate the embedded dataset, run the demo grid, write the report (resumes if interrupted)."""
-    from gradcurriculum.experiments.demo import run_demo
+    """The main job: simulate the embedded dataset, run the demo grid, write the report (resumes if interrupted).
 
-    result, report_path = run_demo(out, workers)
+    Exits 1 when any run (or the baselines) failed, naming each with its error; 2 on bad input.
+    """
+    from gradcurriculum.config import ConfigError
+    from gradcurriculum.experiments.demo import run_demo
+    from gradcurriculum.experiments.grid import GridError, GridRunError
+    from gradcurriculum.scenario.store import StoreError
+
+    try:
+        result, report_path = run_demo(out, workers, progress=progress)
+    except GridRunError as e:
+        _fail_runs(str(e))
+    except (ConfigError, GridError, StoreError, FileExistsError) as e:
+        fail(str(e))
     _print_grid_result(result)
-    typer.echo(f"\nreport: {report_path}")
+    typer.echo(f"\nreport: {report_path}" if report_path else "\nno report: no run finished")
+    _exit_on_failures(result)

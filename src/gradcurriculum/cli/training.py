@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from gradcurriculum.cli._common import echo_json, fail
+from gradcurriculum.cli._common import check_split, echo_json, fail
 
 model_app = typer.Typer(help="Inspect planner presets.", no_args_is_help=True)
 app = typer.Typer()  # top-level verbs (train, evaluate), merged into the main app
@@ -39,8 +39,10 @@ def train_cmd(
     preset: str = typer.Option(None, "--preset", help="Planner preset (paper, cpu, tiny)."),
     seed: int = typer.Option(None, "--seed", help="Seed: same seed = same initial weights and data order."),
     out: Path = typer.Option(None, "--out", help="Run directory (resumed if unfinished, skipped if DONE)."),
-    epochs: int = typer.Option(None, "--epochs", help="Number of epochs (default: the schedule's)."),
+    epochs: int = typer.Option(None, "--epochs", min=1, help="Number of epochs (default: the schedule's)."),
     schedule: str = typer.Option("paper", "--schedule", help="Schedule preset (paper, release) or a YAML config."),
+    progress: bool = typer.Option(None, "--progress/--no-progress",
+                                  help="Lightning's progress bar (default: the config's progress_bar, on)."),
 ) -> None:
     """Train GameFormer; extra arguments are key=value config overrides (e.g. batch_size=4 devices=2)."""
     from gradcurriculum.config import ConfigError, load_config
@@ -50,8 +52,9 @@ def train_cmd(
     overrides = [f"{k}={v}" for k, v in
                  (("data", data), ("preset", preset), ("seed", seed), ("out", out), ("epochs", epochs))
                  if v is not None]
+    flags = [] if progress is None else [f"progress_bar={str(progress).lower()}"]  # last: wins over progress_bar=
     try:
-        cfg = load_config(schedule, [*overrides, *ctx.args])
+        cfg = load_config(schedule, [*overrides, *ctx.args, *flags])
         result = train(cfg)
     except (ConfigError, StoreError, CheckpointError, RunDirError, NonFiniteLossError) as e:
         fail(str(e))
@@ -65,12 +68,14 @@ def train_cmd(
 def evaluate_cmd(
     ckpt: Path = typer.Option(..., "--ckpt", help="A checkpoint (best.ckpt or checkpoints/epoch=EE.ckpt)."),
     data: Path = typer.Option(..., "--data", help="Scenario store."),
-    split: str = typer.Option("val", "--split", help="Split to evaluate (train, val, test)."),
+    split: str = typer.Option("val", "--split", callback=check_split, help="Split to evaluate (train, val, test)."),
     preset: str = typer.Option(None, "--preset", help="Refuse a checkpoint of another planner preset."),
-    batch_size: int = typer.Option(32, "--batch-size", help="Scenarios per forward pass."),
+    batch_size: int = typer.Option(32, "--batch-size", min=1, help="Scenarios per forward pass."),
     baselines: bool = typer.Option(True, "--baselines/--no-baselines",
                                    help="Also score the reference planners (ridge fitted on the train split)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    progress: bool = typer.Option(None, "--progress/--no-progress",
+                                  help="Progress bar on stderr (default: on, off with --json)."),
 ) -> None:
     """Dataset-level loss and open-loop metrics (planning per scenario, prediction per valid neighbour),
     beside constant velocity, constant acceleration and a ridge regression."""
@@ -79,7 +84,8 @@ def evaluate_cmd(
     from gradcurriculum.training.evaluate import comparison_table
 
     try:
-        result = evaluate(ckpt, data, split=split, batch_size=batch_size, preset=preset, baselines=baselines)
+        result = evaluate(ckpt, data, split=split, batch_size=batch_size, preset=preset, baselines=baselines,
+                          progress=(not as_json) if progress is None else progress)
     except (CheckpointError, StoreError) as e:
         fail(str(e))
     if as_json:

@@ -6,23 +6,29 @@ light, agents as boxes (vehicles blue, cyclists green, pedestrians purple), the 
 expert's path (dashed black), the ego's executed path so far (orange), the plan being
 tracked (red), and the ego box (orange). An agent overlapping the ego is drawn red with a
 "collision" label. Written as a GIF with matplotlib's PillowWriter when pillow is
-installed, otherwise as numbered PNG frames in a directory next to ``out_path``.
+installed, otherwise as numbered PNG frames in a directory next to ``out_path``. Either is written
+whole or not at all (a temporary file or directory beside the target, renamed into place; see
+``gradcurriculum.io``), so an interrupted run never leaves half a GIF under the final name. Colours
+come from ``gradcurriculum.palette``.
 """
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+from gradcurriculum import palette
 from gradcurriculum.closedloop.metrics import box_corners, boxes_overlap, ego_box
 from gradcurriculum.closedloop.simulation import ClosedLoopRollout
+from gradcurriculum.io import atomic_path, publish_dir, temp_dir_beside
 from gradcurriculum.scenario.contract import GREEN, PEDESTRIAN, RED, YELLOW
 from gradcurriculum.sim.expert import EGO_LENGTH, EGO_WIDTH
 from gradcurriculum.sim.roads import CONNECTOR, WALKWAY
 
-KIND_COLOURS = {0: "#0072B2", 1: "#CC79A7", 2: "#009E73"}
-LIGHT_COLOURS = {GREEN: "#009E73", YELLOW: "#E69F00", RED: "#D55E00"}
+KIND_COLOURS = dict(enumerate(palette.AGENT_KINDS))
+LIGHT_COLOURS = {s: palette.LIGHTS[s] for s in (GREEN, YELLOW, RED)}
 
 
 def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int = 2, view_m: float = 45.0,
@@ -50,32 +56,32 @@ def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int
         for ln in net.lanes:
             if ln.kind == WALKWAY:
                 continue
-            ax.plot(ln.xy[:, 0], ln.xy[:, 1], color="#bbbbbb", lw=0.8 if ln.kind == CONNECTOR else 1.2, zorder=1)
+            ax.plot(ln.xy[:, 0], ln.xy[:, 1], color=palette.LANE, lw=0.8 if ln.kind == CONNECTOR else 1.2, zorder=1)
             if ln.signal >= 0 and ro.lights:
                 state = ro.lights[ln.signal][f]
                 k = int(np.clip(np.searchsorted(ln.s, max(ln.stop_s, 0.0)), 0, len(ln.xy) - 1))
-                ax.plot(*ln.xy[k], marker="s", ms=5, color=LIGHT_COLOURS.get(int(state), "grey"), zorder=3)
+                ax.plot(*ln.xy[k], marker="s", ms=5, color=LIGHT_COLOURS.get(int(state), palette.GREY), zorder=3)
         for cw in net.crosswalks:
-            ax.fill(cw[:, 0], cw[:, 1], color="#eeeeee", zorder=0)
-        ax.plot(ro.expert[:, 0], ro.expert[:, 1], "k--", lw=0.8, zorder=2, label="expert (log)")
-        ax.plot(ro.ego[: f + 1, 0], ro.ego[: f + 1, 1], color="#E69F00", lw=2.0, zorder=4, label="executed")
+            ax.fill(cw[:, 0], cw[:, 1], color=palette.CROSSWALK, zorder=0)
+        ax.plot(ro.expert[:, 0], ro.expert[:, 1], "--", color=palette.EXPERT, lw=0.8, zorder=2, label="expert (log)")
+        ax.plot(ro.ego[: f + 1, 0], ro.ego[: f + 1, 1], color=palette.EGO, lw=2.0, zorder=4, label="executed")
         if f < len(ro.plans):
-            ax.plot(ro.plans[f, :, 0], ro.plans[f, :, 1], color="#D55E00", lw=1.2, zorder=5, label="plan")
+            ax.plot(ro.plans[f, :, 0], ro.plans[f, :, 1], color=palette.EGO_FUTURE, lw=1.2, zorder=5, label="plan")
         for j in np.flatnonzero(ro.agent_alive[:, f]):
             xy = ro.agent_xy[j, f]
             if abs(xy[0] - cx) > view_m * 1.5 or abs(xy[1] - cy) > view_m * 1.5:
                 continue
             hit = over[j, f]
-            c = "#D55E00" if hit else KIND_COLOURS.get(int(ro.agent_kind[j]), "grey")
+            c = palette.COLLISION if hit else KIND_COLOURS.get(int(ro.agent_kind[j]), palette.GREY)
             poly = box_corners(xy, ro.agent_heading[j, f], *ro.agent_size[j])
             ax.add_patch(Polygon(poly, closed=True, fc=c, ec="k", lw=0.5, alpha=0.9 if hit else 0.7,
                                  zorder=9 if hit else 6))  # a colliding agent is drawn over the ego
             if hit:
-                ax.annotate("collision", xy + 2.5, color="#D55E00", fontsize=8, zorder=10)
+                ax.annotate("collision", xy + 2.5, color=palette.COLLISION, fontsize=8, zorder=10)
             elif ro.agent_kind[j] != PEDESTRIAN and ro.agent_parked[j]:
                 ax.plot(*xy, "kx", ms=3, zorder=7)
         ego_poly = box_corners(ce[f], he[f], EGO_LENGTH, EGO_WIDTH)
-        ax.add_patch(Polygon(ego_poly, closed=True, fc="#E69F00", ec="k", lw=0.8, zorder=8))
+        ax.add_patch(Polygon(ego_poly, closed=True, fc=palette.EGO, ec="k", lw=0.8, zorder=8))
         ax.set_xlim(cx - view_m, cx + view_m)
         ax.set_ylim(cy - view_m, cy + view_m)
         ax.set_aspect("equal")
@@ -88,15 +94,24 @@ def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int
     try:
         import PIL  # noqa: F401
         from matplotlib.animation import FuncAnimation, PillowWriter
-
-        path = out_path if out_path.suffix == ".gif" else out_path.with_suffix(".gif")
-        anim = FuncAnimation(fig, draw, frames=frames)
-        anim.save(path, writer=PillowWriter(fps=fps))
     except ImportError:
-        path = out_path.with_suffix("")
-        path.mkdir(parents=True, exist_ok=True)
-        for n, f in enumerate(frames):
-            draw(f)
-            fig.savefig(path / f"frame_{n:04d}.png")
-    plt.close(fig)
+        FuncAnimation = None
+    try:
+        if FuncAnimation is not None:
+            path = out_path if out_path.suffix == ".gif" else out_path.with_suffix(".gif")
+            with atomic_path(path) as tmp:
+                FuncAnimation(fig, draw, frames=frames).save(tmp, writer=PillowWriter(fps=fps))
+        else:
+            path = out_path.with_suffix("")
+            tmp_dir = temp_dir_beside(path, overwrite=True)  # a derived output: replaced whole
+            try:
+                for n, f in enumerate(frames):
+                    draw(f)
+                    fig.savefig(tmp_dir / f"frame_{n:04d}.png")
+                publish_dir(tmp_dir, path)
+            except BaseException:
+                shutil.rmtree(tmp_dir, ignore_errors=True)
+                raise
+    finally:
+        plt.close(fig)
     return path

@@ -30,13 +30,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gradcurriculum.scenario.contract import DT_S
 from gradcurriculum.scenario.features import wrap_angle
 
 WHEELBASE = 3.089  # [m] nuPlan's ego (Chrysler Pacifica)
 A_ACCEL, A_BRAKE = 4.0, 8.0  # [m/s^2] actuator limits
 MAX_STEER, MAX_STEER_RATE = 0.7, 1.0  # [rad], [rad/s]
 SUBSTEPS = 5  # integration steps per control period
-DT = 0.1  # [s] control period
+DT = DT_S  # [s] control period: one recorded frame
 T_LON = 1.0  # [s] longitudinal look-ahead
 L_Y, L_PSI = 5.0, 1.0  # LQR weights: lateral error [m] and heading error [rad] scales
 K1 = 1.0 / L_Y ** 2

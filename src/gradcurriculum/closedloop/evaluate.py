@@ -18,7 +18,13 @@ import torch
 from tqdm import tqdm
 
 from gradcurriculum.closedloop.metrics import aggregate, scenario_metrics
-from gradcurriculum.closedloop.planners import ClosedLoopError, GameFormerPlanner, Planner, resolve_planner
+from gradcurriculum.closedloop.planners import (
+    UNFITTED_REFERENCES,
+    ClosedLoopError,
+    GameFormerPlanner,
+    Planner,
+    resolve_planner,
+)
 from gradcurriculum.closedloop.scenarios import ClosedLoopScenario, scenarios_from_store
 from gradcurriculum.closedloop.simulation import AGENT_MODES, ClosedLoopWorld
 
@@ -83,13 +89,17 @@ def evaluate_closed_loop(ckpt_or_planner, data_dir: str | Path, split: str = "va
     """Closed-loop evaluation of a checkpoint (path), a GameFormer network or a ``Planner`` on a store.
 
     ``planner="expert"`` / ``"constant-velocity"`` / ``"constant-acceleration"`` evaluate a
-    reference planner instead (the checkpoint argument may then be None); ``planner="ridge"``
+    reference planner instead (the checkpoint argument must then be None: it would be recorded
+    but not used); ``planner="ridge"``
     the ridge baseline, from a ``RidgeModel`` or a ridge ``.npz`` path in the checkpoint
     argument, or fitted on the store's ``train`` split when that is None. Raises
     ``ClosedLoopError`` for a store that cannot be re-simulated (imported from real data) or a
     planner whose features do not match the simulator's, ``CheckpointError`` / ``StoreError``
     for unreadable inputs.
     """
+    if planner in UNFITTED_REFERENCES and ckpt_or_planner is not None:
+        raise ClosedLoopError(f"planner {planner!r} is built from nothing and would ignore the checkpoint "
+                              f"{ckpt_or_planner!r}; pass None")
     pl = resolve_planner(ckpt_or_planner, planner, data=data_dir)
     scenarios = scenarios_from_store(data_dir, split, limit)
     if isinstance(pl, GameFormerPlanner):

@@ -64,7 +64,7 @@ from scipy.signal import savgol_filter
 
 from gradcurriculum.closedloop.controller import WHEELBASE
 from gradcurriculum.closedloop.simulation import ClosedLoopRollout, project_on_routes
-from gradcurriculum.scenario.contract import PEDESTRIAN, RED
+from gradcurriculum.scenario.contract import DT_S, PEDESTRIAN, RED
 from gradcurriculum.scenario.features import wrap_angle
 from gradcurriculum.sim.expert import EGO_FRONT, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
 from gradcurriculum.sim.roads import WALKWAY
@@ -177,7 +177,7 @@ def _collisions(ro: ClosedLoopRollout, geo: MapGeometry, outside: np.ndarray):
 
 def _ttc_ok(ro: ClosedLoopRollout, over: np.ndarray) -> tuple[bool, float]:
     ce, he = ego_box(ro.ego)
-    taus = np.arange(1, int(round(TTC_HORIZON_S / 0.1)) + 1) * 0.1  # (K,)
+    taus = np.arange(1, int(round(TTC_HORIZON_S / DT_S)) + 1) * DT_S  # (K,)
     ego_dir = np.stack([np.cos(he), np.sin(he)], -1)  # (F, 2)
     moving = ro.ego[:, 3] >= 0.005
     rel = ro.agent_xy - ro.ego[None, :, :2]  # (N, F, 2)
@@ -215,9 +215,9 @@ def _comfort(ro: ClosedLoopRollout) -> tuple[bool, dict]:
     lon = savgol_filter(ro.ego[:, 4], win, 2)
     lat = savgol_filter(v * v * kap, win, 2)
     yaw_rate = savgol_filter(v * kap, win, 2)
-    yaw_acc = savgol_filter(v * kap, win, 2, deriv=1, delta=0.1)
-    lon_jerk = savgol_filter(ro.ego[:, 4], win, 2, deriv=1, delta=0.1)
-    lat_jerk = savgol_filter(v * v * kap, win, 2, deriv=1, delta=0.1)
+    yaw_acc = savgol_filter(v * kap, win, 2, deriv=1, delta=DT_S)
+    lon_jerk = savgol_filter(ro.ego[:, 4], win, 2, deriv=1, delta=DT_S)
+    lat_jerk = savgol_filter(v * v * kap, win, 2, deriv=1, delta=DT_S)
     jerk = np.hypot(lon_jerk, lat_jerk)
     q = {"lon_acc_min": float(lon.min()), "lon_acc_max": float(lon.max()), "lat_acc": float(np.abs(lat).max()),
          "yaw_rate": float(np.abs(yaw_rate).max()), "yaw_acc": float(np.abs(yaw_acc).max()),

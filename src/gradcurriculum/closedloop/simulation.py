@@ -39,7 +39,7 @@ from gradcurriculum.closedloop.controller import EgoState
 from gradcurriculum.closedloop.planners import PlanContext, Planner
 from gradcurriculum.closedloop.scenarios import ClosedLoopScenario
 from gradcurriculum.scenario.batch import ScenarioBatch
-from gradcurriculum.scenario.contract import FIELDS, NUM_FUTURE, NUM_PAST, UNKNOWN
+from gradcurriculum.scenario.contract import DT_S, FIELDS, NUM_FUTURE, NUM_PAST, UNKNOWN
 from gradcurriculum.scenario.features import WorldScene, extract_features, wrap_angle
 from gradcurriculum.sim.roads import RoadNetwork
 from gradcurriculum.sim.world import (
@@ -53,7 +53,7 @@ from gradcurriculum.sim.world import (
     simulate_batch,
 )
 
-DT = 0.1  # [s] loop step
+DT = DT_S  # [s] loop step: one recorded frame
 PRESENT = NUM_PAST - 1  # buffer index of t = 0
 AGENT_MODES = ("nonreactive", "reactive")
 

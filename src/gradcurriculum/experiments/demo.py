@@ -22,7 +22,7 @@ from gradcurriculum.experiments.report import build_report
 DEMO_TRAIN, DEMO_VAL, DEMO_SEED = 800, 200, 0
 
 
-def ensure_demo_data(root: Path, workers: int) -> Path:
+def ensure_demo_data(root: Path, workers: int, progress: bool = True) -> Path:
     from gradcurriculum.scenario.sources.synthetic import synthesize_store
 
     data = root / "data"
@@ -32,15 +32,21 @@ def ensure_demo_data(root: Path, workers: int) -> Path:
         if counts == {"train": DEMO_TRAIN, "val": DEMO_VAL}:
             return data
         raise FileExistsError(f"{data} holds another dataset ({counts}); remove it or use another --out")
-    return synthesize_store(data, DEMO_TRAIN, DEMO_VAL, DEMO_SEED, None, workers)
+    return synthesize_store(data, DEMO_TRAIN, DEMO_VAL, DEMO_SEED, None, workers, progress=progress)
 
 
-def run_demo(out: str | Path = "demo", workers: int = 2, overrides: list[str] | None = None
-             ) -> tuple[GridResult, Path]:
+def run_demo(out: str | Path = "demo", workers: int = 2, overrides: list[str] | None = None,
+             progress: bool = True) -> tuple[GridResult, Path | None]:
+    """Data, grid and report; the report path is None when no run finished (nothing to report).
+
+    Failed runs do not stop the demo: they are in ``GridResult.failed`` (the CLI exits 1 on them).
+    """
     root = Path(out)
-    data = ensure_demo_data(root, workers)
+    data = ensure_demo_data(root, workers, progress)
     cfg = load_grid_config("demo", [f"data={data}", f"out={root / 'runs'}", f"max_parallel={workers}",
-                                    *(overrides or [])])
+                                    f"progress={str(progress).lower()}", *(overrides or [])])
     result = run_grid(cfg)
+    if result.results.empty:
+        return result, None
     report = build_report(root / "runs", root / "report")
     return result, report.out / "report.html"

@@ -1,6 +1,6 @@
 """Figures of the paper as functions of the results / curves / score tables (PNG and PDF).
 
-Colours are the Okabe-Ito colour-blind-safe palette. Each function takes tables, draws
+Colours come from ``gradcurriculum.palette`` (Okabe-Ito, colour-blind safe). Each function takes tables, draws
 on a new figure and returns it; ``save`` writes both formats. Nothing here trains.
 """
 
@@ -17,30 +17,19 @@ import pandas as pd  # noqa: E402
 
 from gradcurriculum.curriculum.schedule import Schedule, effective_sample_size  # noqa: E402
 from gradcurriculum.experiments.tables import METRIC_LABELS, baseline_label  # noqa: E402
-
-OKABE_ITO = ("#0072B2", "#E69F00", "#009E73", "#D55E00", "#CC79A7", "#56B4E9", "#F0E442", "#000000")
-# Reference planners: dashed grey lines (never a method colour), each its own dash pattern so coinciding
-# lines stay apart.
-BASELINE_STYLES = (("#333333", (0, (6, 3))), ("#777777", (0, (3, 2))), ("#999999", (0, (8, 2, 2, 2))))
-
-
-def _colours(methods) -> dict[str, str]:
-    return {m: OKABE_ITO[i % len(OKABE_ITO)] for i, m in enumerate(methods)}
+from gradcurriculum.io import save_figure_atomic  # noqa: E402
+from gradcurriculum.palette import BASELINE_STYLES, BLACK, GREY, OKABE_ITO, TIERS  # noqa: E402
+from gradcurriculum.palette import method_colours as _colours  # noqa: E402
 
 
 def save(fig, out_stem: str | Path) -> list[Path]:
-    """Write ``<stem>.png`` and ``<stem>.pdf`` (each to a temporary name, then renamed)."""
+    """Write ``<stem>.png`` and ``<stem>.pdf``, each whole or not at all (``io.save_figure_atomic``)."""
     out_stem = Path(out_stem)
-    out_stem.parent.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for ext in ("png", "pdf"):
-        final = out_stem.with_suffix(f".{ext}")
-        tmp = final.with_name(f".{final.stem}.tmp.{ext}")
-        fig.savefig(tmp, dpi=150, bbox_inches="tight")
-        tmp.replace(final)
-        paths.append(final)
-    plt.close(fig)
-    return paths
+    try:
+        return [save_figure_atomic(fig, out_stem.with_suffix(f".{ext}"), dpi=150, bbox_inches="tight")
+                for ext in ("png", "pdf")]
+    finally:
+        plt.close(fig)
 
 
 def _baseline_values(baselines: pd.DataFrame | None, metric: str) -> list[tuple[str, float]]:
@@ -75,9 +64,9 @@ def bar_with_seeds(results: pd.DataFrame, metric: str = "plan_ade", baselines: p
     fig, ax = plt.subplots(figsize=(1.2 + 0.9 * len(methods), 3.6))
     for i, m in enumerate(methods):
         v = rows[rows["method"] == m]["value"].to_numpy()
-        ax.bar(i, v.mean(), yerr=v.std(ddof=0), color=colours[m], alpha=0.75, capsize=4, edgecolor="black", lw=0.6)
+        ax.bar(i, v.mean(), yerr=v.std(ddof=0), color=colours[m], alpha=0.75, capsize=4, edgecolor=BLACK, lw=0.6)
         jitter = np.linspace(-0.18, 0.18, len(v)) if len(v) > 1 else np.zeros(1)
-        ax.scatter(i + jitter, v, color="black", s=14, zorder=3)
+        ax.scatter(i + jitter, v, color=BLACK, s=14, zorder=3)
     ax.set_xticks(range(len(methods)), methods, rotation=30, ha="right")
     ax.set_ylabel(METRIC_LABELS.get(metric, metric))
     ax.set_title(f"{METRIC_LABELS.get(metric, metric)}: mean ± 1 sd (ddof = 0), dots = seeds", fontsize=9)
@@ -149,12 +138,12 @@ def schedule_figure(scores: np.ndarray, schedule: Schedule | None = None, epochs
     scores = np.asarray(scores, dtype=np.float64)
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(9, 3.4))
     e = np.arange(1, epochs + 1)
-    for q, colour in zip((0.2, 0.5, 0.8, 1.0), OKABE_ITO, strict=False):
+    for q, colour in zip((0.2, 0.5, 0.8, 1.0), TIERS, strict=True):
         s = np.quantile(scores, q)
         ax1.plot(e, [schedule.weights(np.array([s]), k)[0] for k in e], color=colour,
                  label=f"score at {int(q * 100)}th pct ({s:.2f})")
-    ax1.axvline(schedule.e_warm, ls=":", color="grey")
-    ax1.axvline(schedule.e_ramp, ls=":", color="grey")
+    ax1.axvline(schedule.e_warm, ls=":", color=GREY)
+    ax1.axvline(schedule.e_ramp, ls=":", color=GREY)
     ax1.set_xlabel("epoch")
     ax1.set_ylabel("weight")
     ax1.legend(fontsize=7)

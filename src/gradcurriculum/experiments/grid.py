@@ -15,7 +15,9 @@ velocity, constant acceleration, ridge: ``planner.baselines``; they are not meth
 enter results.parquet or the paired statistics), every other run through a launcher (a local
 process pool, or Ray), then the tidy tables. A run with ``DONE`` is skipped; a run
 without it resumes from its last checkpoint; a failed run is recorded in ``FAILED`` and
-does not stop the others.
+does not stop the others (``GridResult.failed`` lists them; the CLI then exits 1). A score
+file is read through ``valuation.scores.load_scores`` and its ``score_norm`` checked (finite,
+in [0, 1]) before any curriculum sees it.
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ import pandas as pd
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from gradcurriculum.config import ConfigError, parse_overrides
+from gradcurriculum.config import MECHANISMS, ConfigError, parse_overrides
 from gradcurriculum.experiments.methods import DEFAULT_METHODS, build_weighting, get_method
 from gradcurriculum.io import write_bytes_atomic, write_json_atomic, write_text_atomic
 
@@ -46,6 +48,7 @@ METRICS = {
     "pred_ade_top": "val_pred_ade_top", "pred_fde_top": "val_pred_fde_top", "val_loss": "val_loss",
 }
 BACKENDS = ("local", "ray")
+TRACIN_CHECKPOINTS = ("best", "all")
 
 
 @dataclass
@@ -118,6 +121,10 @@ class GridError(ValueError):
     """A grid that cannot run as asked (unknown method, config mismatch, bad scores)."""
 
 
+class GridRunError(GridError):
+    """The grid started, but a run every other run depends on (the reference run) failed."""
+
+
 def load_grid_config(preset: str = "tiny", overrides: list[str] | None = None) -> GridConfig:
     """Defaults <- preset <- ``key=value`` overrides, type-checked by OmegaConf.
 
@@ -141,8 +148,19 @@ def load_grid_config(preset: str = "tiny", overrides: list[str] | None = None) -
             get_method(m)
         except ValueError as e:
             raise GridError(str(e)) from None
-    if cfg.backend not in BACKENDS:
-        raise ConfigError(f"key 'backend': {cfg.backend!r} is not one of {BACKENDS}")
+    choices = (("backend", BACKENDS), ("tracin_checkpoints", TRACIN_CHECKPOINTS), ("mechanism", MECHANISMS))
+    for key, allowed in choices:
+        if getattr(cfg, key) not in allowed:
+            raise ConfigError(f"key {key!r}: {getattr(cfg, key)!r} is not one of {allowed}")
+    ranges = [("max_parallel", cfg.max_parallel >= 0, ">= 0"), ("threads_per_run", cfg.threads_per_run >= 1, ">= 1"),
+              ("e_warm", cfg.e_warm >= 0, ">= 0"), ("e_ramp", cfg.e_ramp > cfg.e_warm, f"> e_warm ({cfg.e_warm})"),
+              ("w_max", cfg.w_max >= 1, ">= 1"), ("spl_start_fraction", 0 < cfg.spl_start_fraction <= 1, "in (0, 1]"),
+              ("closed_loop_limit", cfg.closed_loop_limit >= 0, ">= 0 (0: all)"),
+              ("closed_loop_horizon_s", cfg.closed_loop_horizon_s > 0, "> 0"),
+              ("closed_loop_replan_every", cfg.closed_loop_replan_every >= 1, ">= 1")]
+    for key, ok, expected in ranges:
+        if not ok:
+            raise ConfigError(f"key {key!r}: must be {expected}, got {getattr(cfg, key)!r}")
     if cfg.data == "???" or cfg.out == "???":
         raise ConfigError("keys 'data' and 'out' are required")
     if len(set(cfg.seeds)) != len(cfg.seeds) or not cfg.seeds:
@@ -193,7 +211,6 @@ def execute_run(spec: RunSpec) -> RunOutcome:
     from gradcurriculum.curriculum.schedule import Schedule
     from gradcurriculum.scenario.store import ScenarioStore
     from gradcurriculum.training import train
-    from gradcurriculum.valuation.scores import load_scores
 
     t0 = time.time()
     run_dir = Path(spec.run_dir)
@@ -204,7 +221,7 @@ def execute_run(spec: RunSpec) -> RunOutcome:
         if (run_dir / "DONE").exists():
             closed_loop_metrics(spec, run_dir, store)
             return RunOutcome(spec.method, spec.seed, "skipped", 0.0)
-        scores = {name: load_scores(path, store).series("score_norm") for name, path in spec.score_files.items()}
+        scores = {name: read_score_norm(path, store) for name, path in spec.score_files.items()}
         weighting = build_weighting(get_method(spec.method), scores, Schedule(spec.e_warm, spec.e_ramp, spec.w_max),
                                     spec.mechanism, seed=spec.seed, spl_start_fraction=spec.spl_start_fraction)
         cfg = load_config("paper", [*spec.train_overrides, f"data={spec.data}", f"out={run_dir}",
@@ -361,6 +378,30 @@ def _spec(cfg: GridConfig, method: str, seed: int, score_files: dict[str, str], 
                    cfg.threads_per_run, closed_loop)
 
 
+def read_score_norm(path: str | Path, store) -> pd.Series:
+    """``score_norm`` of a score file, by scenario_id in store order, checked before a curriculum sees it.
+
+    Read through ``load_scores`` (format, NaN scores, coverage of the training split); ``score_norm``
+    must be present, finite and in [0, 1]. Any problem is a ``GridError`` naming the file.
+    """
+    import numpy as np
+
+    from gradcurriculum.valuation.scores import load_scores
+
+    try:
+        table = load_scores(path, store)
+    except ValueError as e:  # ScoreError and its subclasses: their messages name the file
+        raise GridError(str(e) if str(path) in str(e) else f"score file {path}: {e}") from None
+    if "score_norm" not in table.frame.columns:
+        raise GridError(f"score file {path}: column 'score_norm' is missing (columns: {list(table.frame.columns)})")
+    norm = table.series("score_norm").astype(np.float64)
+    bad = ~(np.isfinite(norm.to_numpy()) & (norm.to_numpy() >= 0) & (norm.to_numpy() <= 1))
+    if bad.any():
+        raise GridError(f"score file {path}: column 'score_norm' must be finite and in [0, 1]; {int(bad.sum())} "
+                        f"value(s) are not, e.g. {norm[bad].head(3).to_dict()}")
+    return norm
+
+
 def needed_scores(methods: list[str]) -> set[str]:
     need = {get_method(m).score for m in methods} - {None}
     if "hybrid" in need:
@@ -385,7 +426,8 @@ def reference_checkpoint(cfg: GridConfig, need: set[str]) -> tuple[Path | None, 
         Path(cfg.out) / "reference" / f"seed={cfg.seeds[0]}"
     outcome = execute_run(_spec(cfg, "uniform", cfg.seeds[0], {}, ref_dir))
     if outcome.status == "failed":
-        raise GridError(f"the reference run {ref_dir} failed ({outcome.error}); no scores, no curricula")
+        raise GridRunError(f"the reference run {ref_dir} failed ({outcome.error}); no scores, no curricula; "
+                           f"details in {ref_dir / 'FAILED'}")
     return ref_dir / "best.ckpt", [outcome]
 
 
@@ -406,7 +448,7 @@ def compute_scores(cfg: GridConfig, need: set[str], ckpt: Path | None) -> dict[s
     def reuse(name) -> bool:
         if not files[name].exists():
             return False
-        load_scores(files[name], store)  # raises if it does not cover this dataset's training split
+        read_score_norm(files[name], store)  # raises if unusable or not covering this store's training split
         return True
 
     if "metadata" in need and not reuse("metadata"):

@@ -10,6 +10,11 @@ scores/, grid.yaml, and baselines.parquet + baselines/metrics.json where the gri
 so a report regenerates in seconds without retraining. Baselines (reference planners) appear
 as labelled reference rows and dashed lines, never as methods; older grids without them
 report as before.
+
+The report directory is a derived output: it is built whole in a temporary directory beside
+the target and published in one rename (``io.temp_dir_beside`` + ``io.publish_dir``), so a
+rerun replaces the previous report whole and an interrupted one leaves the old report intact.
+An existing directory that is not a report (no report.md or report.html) is never replaced.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import json
 import os
 import platform
 import re
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,7 +44,7 @@ from gradcurriculum.experiments.tables import (
     metrics_table,
     per_seed_table,
 )
-from gradcurriculum.io import write_text_atomic
+from gradcurriculum.io import publish_dir, temp_dir_beside, write_text_atomic
 
 
 @dataclass
@@ -87,12 +93,42 @@ def _missing_baselines(info: dict) -> str:
     return "".join(f" The {name} baseline is missing: {why}." for name, why in info.get("skipped", {}).items())
 
 
+REPORT_FILES = ("report.md", "report.html")
+
+
+def _check_report_target(out: Path, grid_dir: Path) -> None:
+    """``out`` is replaced whole: refuse anything but an absent, empty or earlier report directory."""
+    if out.exists() and not out.is_dir():
+        raise GridError(f"report directory {out}: exists and is not a directory")
+    if out.resolve() in (grid_dir.resolve(), *grid_dir.resolve().parents):
+        raise GridError(f"report directory {out}: would replace the grid {grid_dir}; choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not any((out / f).is_file() for f in REPORT_FILES):
+        raise GridError(f"report directory {out}: not empty and not a report (no report.md or report.html); "
+                        "choose another --out")
+
+
 def build_report(grid_dir: str | Path, out: str | Path) -> Report:
-    """Write tables, figures, report.md and report.html for the grid at ``grid_dir``."""
+    """Write tables, figures, report.md and report.html for the grid at ``grid_dir`` into ``out``, whole."""
     grid_dir, out = Path(grid_dir), Path(out)
     results_path = grid_dir / "results.parquet"
     if not results_path.exists():
         raise GridError(f"{grid_dir}: no results.parquet (run `gradcurriculum experiment run` first)")
+    _check_report_target(out, grid_dir)
+    tmp = temp_dir_beside(out, overwrite=True)
+    try:
+        report = _write_report(grid_dir, tmp)
+        publish_dir(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    report.out = out
+    report.figures = [(name, caption, out / path.relative_to(tmp)) for name, caption, path in report.figures]
+    return report
+
+
+def _write_report(grid_dir: Path, out: Path) -> Report:
+    """The report's files under ``out`` (a fresh directory); figure paths point into it."""
+    results_path = grid_dir / "results.parquet"
     results = pd.read_parquet(results_path)
     if results.empty:
         raise GridError(f"{results_path}: no finished runs to report")
@@ -167,7 +203,7 @@ def build_report(grid_dir: str | Path, out: str | Path) -> Report:
         rows = store.row_of(list(picks.values()))
         types = store.manifest["scenario_type"].to_numpy()[rows]
         add("quadrant_examples", "Example scenarios from the four quadrants of the TracIn x metadata plane "
-            "(ego past blue, future red; agents past grey, future orange).",
+            "(ego past orange, future vermillion; agents past grey, future blue, dashed).",
             figures.quadrant_examples([store.sample(r) for r in rows],
                                       [f"{q}: {sid} ({t})" for (q, sid), t in zip(picks.items(), types, strict=True)]))
 

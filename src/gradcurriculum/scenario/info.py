@@ -1,4 +1,4 @@
-"""What a store holds: counts by split and type, validity statistics, content hash."""
+"""What a store holds: counts by split and type, validity statistics, extra columns, content hash."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ def store_info(store: ScenarioStore, verify: bool = False) -> dict:
         "by_type": m.groupby(["split", "scenario_type"]).size().unstack(0, fill_value=0).to_dict(),
         "by_source": m["source"].value_counts().to_dict(),
         "by_map": m["map_name"].value_counts().to_dict(),
+        "num_groups": int(m["group"].nunique()),
         "validity": {
             "neighbors_per_scenario_mean": float(nb_valid.sum(1).mean()) if len(store) else 0.0,
             "neighbors_future_steps_valid": _share(a["neighbors_future_valid"], nb_valid[..., None]),
@@ -29,10 +30,13 @@ def store_info(store: ScenarioStore, verify: bool = False) -> dict:
             "route_lanes_per_scenario_mean": _mean_elements(a["route_lanes_valid"]),
             "scenarios_without_route": int((~np.asarray(a["route_lanes_valid"]).any(axis=(1, 2))).sum()),
         },
+        "extra_columns": store.extra_columns,
+        "notes": (["group column missing (written by an older version): each scenario is its own group"]
+                  if store.group_missing else []),
         "content_hash": store.content_hash,
     }
-    if verify:
-        recomputed = content_hash(store.root, m)
+    if verify:  # with the algorithm the store was hashed with (v1 stores: ids and fields only)
+        recomputed = content_hash(store.root, m, version=store.schema.get("content_hash_version", 1))
         info["content_hash_verified"] = recomputed == store.content_hash
     return info
 

@@ -6,11 +6,12 @@ from pathlib import Path
 
 import numpy as np
 
+from gradcurriculum import palette
 from gradcurriculum.scenario.contract import AGENT_TYPES
 
-EGO_PAST, EGO_FUTURE = "#1f5fbf", "#d62728"  # blue, red
-AGENT_PAST, AGENT_FUTURE = "#7f7f7f", "#ff7f0e"  # grey, orange
-LIGHT_COLOURS = ("#2ca02c", "#e5c100", "#d62728", "#c8c8c8")  # green, yellow, red, unknown
+EGO_PAST, EGO_FUTURE = palette.EGO, palette.EGO_FUTURE
+AGENT_PAST, AGENT_FUTURE = palette.AGENT_PAST, palette.AGENT_FUTURE
+LIGHT_COLOURS = palette.LIGHTS  # green, yellow, red, unknown
 
 
 def _box(x: float, y: float, heading: float, length: float, width: float) -> np.ndarray:
@@ -28,10 +29,11 @@ def draw_scenario(ax, sample: dict[str, np.ndarray], title: str | None = None, e
             ax.plot(lane[valid, 0], lane[valid, 1], color=LIGHT_COLOURS[light], lw=1.0, zorder=1)
     for cw, valid in zip(sample["crosswalks"], sample["crosswalks_valid"], strict=True):
         if valid.any():
-            ax.fill(cw[valid, 0], cw[valid, 1], facecolor="none", edgecolor="#555555", hatch="///", lw=0.6, zorder=1)
+            ax.fill(cw[valid, 0], cw[valid, 1], facecolor="none", edgecolor=palette.CROSSWALK_EDGE, hatch="///",
+                    lw=0.6, zorder=1)
     for route, valid in zip(sample["route_lanes"], sample["route_lanes_valid"], strict=True):
         if valid.any():
-            ax.plot(route[valid, 0], route[valid, 1], color="#9ecae1", lw=5, alpha=0.6, zorder=0,
+            ax.plot(route[valid, 0], route[valid, 1], color=palette.ROUTE, lw=5, alpha=0.6, zorder=0,
                     solid_capstyle="round")
     nb, nb_valid = sample["neighbors_past"], sample["neighbors_valid"]
     for i in np.flatnonzero(nb_valid):

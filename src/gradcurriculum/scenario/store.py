@@ -1,13 +1,18 @@
 """The dataset store: one memory-mapped ``.npy`` per field, a manifest and a schema.
 
     data/<name>/schema.json        format version, per-field shape/dtype, counts, content hash
-    data/<name>/manifest.parquet   one row per scenario (scenario_id, source, map_name, ...)
+    data/<name>/manifest.parquet   one row per scenario: contract.MANIFEST_COLUMNS, then any extra columns
     data/<name>/<field>.npy        (num_scenarios, *field shape), memory-mapped on read
 
 A batch is a gather along the first axis of each field, so random access never limits
 training and a store larger than RAM works. A store is written into a temporary sibling
 directory and renamed into place only when complete, so a crash or a rejected input never
 leaves a half-written store where the user expects one.
+
+Reading checks everything the readers rely on (schema keys, field files, manifest columns and
+types, unique ids, known splits, row counts) and raises ``StoreError`` naming the file and the
+key or column. Stores written before the ``group`` column existed are read with each scenario
+its own group.
 """
 
 from __future__ import annotations
@@ -15,16 +20,18 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
 import torch
 
 from gradcurriculum.io import publish_dir, temp_dir_beside, write_json_atomic
 from gradcurriculum.scenario.batch import ScenarioBatch
-from gradcurriculum.scenario.contract import FIELDS, MANIFEST_COLUMNS, validate_sample
+from gradcurriculum.scenario.contract import FIELDS, MANIFEST_COLUMNS, SPLITS, validate_sample
+from gradcurriculum.scenario.splits import SplitSpec, assign_splits
 
 FORMAT_NAME = "gradcurriculum-scenario-store"
 FORMAT_VERSION = 1
@@ -55,8 +62,11 @@ class StoreWriter:
     replaces an existing store only once the new one is complete.
     """
 
-    def __init__(self, out_dir: str | Path, overwrite: bool = False):
+    def __init__(self, out_dir: str | Path, overwrite: bool = False, split: SplitSpec | None = None):
+        """``split``, when given, reassigns every row's split at ``close()`` (``scenario.splits``),
+        by group, so the rows' own ``split`` values are ignored."""
         self.out_dir = Path(out_dir)
+        self.split = split
         self._tmp = temp_dir_beside(self.out_dir, overwrite)
         self._files = {f.name: open(self._tmp / f"{f.name}.npy", "wb") for f in FIELDS}
         for fh in self._files.values():
@@ -82,29 +92,23 @@ class StoreWriter:
         return len(self._rows)
 
     def close(self, extra_schema: dict | None = None) -> Path:
-        n = len(self._rows)
-        for f in FIELDS:
-            fh = self._files[f.name]
-            fh.seek(0)
-            fh.write(_npy_header(f.dtype, (n, *f.shape)))
-            fh.close()
-        manifest = pd.DataFrame(self._rows, columns=list(dict.fromkeys([*MANIFEST_COLUMNS, *self._extra_cols()])))
-        for col, dtype in MANIFEST_COLUMNS.items():
-            manifest[col] = manifest[col].astype(dtype)
-        manifest.to_parquet(self._tmp / "manifest.parquet", index=False)
-        schema = {
-            "format": FORMAT_NAME,
-            "format_version": FORMAT_VERSION,
-            "num_scenarios": n,
-            "fields": {f.name: {"shape": list(f.shape), "dtype": f.dtype.str} for f in FIELDS},
-            "counts": {"split": manifest["split"].value_counts().to_dict()},
-            "content_hash": content_hash(self._tmp, manifest),
-            **(extra_schema or {}),
-        }
-        write_json_atomic(self._tmp / "schema.json", schema)
-        return publish_dir(self._tmp, self.out_dir)
+        """Finish the field files, write manifest and schema, publish; on any error discard everything."""
+        try:
+            n = len(self._rows)
+            for f in FIELDS:
+                fh = self._files[f.name]
+                fh.seek(0)
+                fh.write(_npy_header(f.dtype, (n, *f.shape)))
+                fh.close()
+            columns = list(dict.fromkeys([*MANIFEST_COLUMNS, *self._extra_cols()]))
+            manifest = pd.DataFrame(self._rows, columns=columns)
+            return _finish_store(self._tmp, self.out_dir, manifest, self.split, extra_schema)
+        except BaseException:
+            self.abort()
+            raise
 
     def abort(self) -> None:
+        """Discard everything written (also after a failed ``close``)."""
         for fh in self._files.values():
             fh.close()
         shutil.rmtree(self._tmp, ignore_errors=True)
@@ -122,6 +126,64 @@ class StoreWriter:
             self.abort()
 
 
+def _finish_store(tmp: Path, out_dir: Path, manifest: pd.DataFrame, split: SplitSpec | None,
+                  extra_schema: dict | None) -> Path:
+    """Write manifest and schema into ``tmp`` (whose field files are complete) and publish it."""
+    if split is not None:
+        manifest["split"] = assign_splits(manifest, split)
+    for col, dtype in MANIFEST_COLUMNS.items():
+        manifest[col] = manifest[col].astype(dtype)
+    manifest.to_parquet(tmp / "manifest.parquet", index=False)
+    schema = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "num_scenarios": len(manifest),
+        "fields": {f.name: {"shape": list(f.shape), "dtype": f.dtype.str} for f in FIELDS},
+        "counts": {"split": manifest["split"].value_counts().to_dict()},
+        "content_hash": content_hash(tmp, manifest),
+        "content_hash_version": CONTENT_HASH_VERSION,
+        **(extra_schema or {}),
+    }
+    write_json_atomic(tmp / "schema.json", schema)
+    return publish_dir(tmp, out_dir)
+
+
+def write_rows_of(
+    out_dir: str | Path,
+    parts: Sequence[tuple[ScenarioStore, np.ndarray]],
+    manifest: pd.DataFrame,
+    overwrite: bool = False,
+    split: SplitSpec | None = None,
+    extra_schema: dict | None = None,
+    chunk_rows: int = 256,
+) -> Path:
+    """A new store of the given rows of open stores, concatenated in order; field bytes are copied as is.
+
+    ``manifest`` holds one row per copied row, in the same order (split, merge and filter
+    build it from the sources' manifests, so extra columns survive). Published atomically.
+    """
+    out_dir = Path(out_dir)
+    n = sum(len(rows) for _, rows in parts)
+    if len(manifest) != n:
+        raise ValueError(f"{out_dir}: {len(manifest)} manifest rows for {n} scenario rows")
+    ids = manifest["scenario_id"].astype(str)
+    if ids.duplicated().any():
+        raise ValueError(f"{out_dir}: duplicate scenario_id {ids[ids.duplicated()].iloc[0]!r}")
+    tmp = temp_dir_beside(out_dir, overwrite)
+    try:
+        for f in FIELDS:
+            with open(tmp / f"{f.name}.npy", "wb") as fh:
+                fh.write(_npy_header(f.dtype, (n, *f.shape)))
+                for store, rows in parts:
+                    rows = np.asarray(rows, dtype=np.int64)
+                    for i in range(0, len(rows), chunk_rows):
+                        fh.write(np.ascontiguousarray(store.arrays[f.name][rows[i : i + chunk_rows]]).tobytes())
+        return _finish_store(tmp, out_dir, manifest.reset_index(drop=True), split, extra_schema)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
 def write_store(
     out_dir: str | Path, items: Iterable[tuple[dict[str, np.ndarray], dict[str, str]]], overwrite: bool = False
 ) -> Path:
@@ -132,10 +194,18 @@ def write_store(
     return Path(out_dir)
 
 
-def content_hash(root: Path, manifest: pd.DataFrame) -> str:
-    """sha256 over the scenario ids and every field's bytes, in field order."""
+# Version 2 also covers each row's split, so a re-split store hashes differently (score files,
+# checkpoints and grid records are keyed by the hash). Version 1 (stores without
+# ``content_hash_version`` in their schema) covered the ids and the field bytes only.
+CONTENT_HASH_VERSION = 2
+
+
+def content_hash(root: Path, manifest: pd.DataFrame, version: int = CONTENT_HASH_VERSION) -> str:
+    """sha256 over one ``scenario_id<TAB>split`` line per row (v1: the ids), then every field's bytes."""
     h = hashlib.sha256()
-    h.update("\n".join(manifest["scenario_id"].astype(str)).encode())
+    ids = manifest["scenario_id"].astype(str)
+    lines = ids if version == 1 else ids + "\t" + manifest["split"].astype(str)
+    h.update("\n".join(lines).encode())
     for f in FIELDS:
         with open(root / f"{f.name}.npy", "rb") as fh:
             fh.seek(_HEADER_BYTES)
@@ -148,23 +218,10 @@ class ScenarioStore:
     """A read-only view of a store: memory-mapped fields, the manifest, batch gathers."""
 
     def __init__(self, root: str | Path):
+        """Open and check a store: every problem raises ``StoreError`` naming the file and key/column."""
         self.root = Path(root)
-        schema_path = self.root / "schema.json"
-        if not schema_path.is_file():
-            raise StoreError(f"{self.root} is not a scenario store: {schema_path.name} is missing")
-        try:
-            self.schema = json.loads(schema_path.read_text())
-        except json.JSONDecodeError as e:
-            raise StoreError(f"{schema_path}: not valid JSON ({e})") from e
-        version = self.schema.get("format_version")
-        if self.schema.get("format") != FORMAT_NAME or version != FORMAT_VERSION:
-            raise StoreError(
-                f"{schema_path}: format {self.schema.get('format')!r} version {version!r}; this "
-                f"gradcurriculum reads {FORMAT_NAME!r} version {FORMAT_VERSION}. "
-                + ("Upgrade gradcurriculum to read it." if isinstance(version, int) and version > FORMAT_VERSION
-                   else "Re-create the store with `gradcurriculum data` from its source.")
-            )
-        self.num_scenarios = int(self.schema["num_scenarios"])
+        self.schema = _read_schema(self.root)
+        self.num_scenarios = self.schema["num_scenarios"]
         self.arrays: dict[str, np.ndarray] = {}
         for f in FIELDS:
             path = self.root / f"{f.name}.npy"
@@ -176,13 +233,14 @@ class ScenarioStore:
             if arr.shape != expected or arr.dtype != f.dtype:
                 raise StoreError(f"{path}: field {f.name!r} is {arr.dtype} {arr.shape}, expected {f.dtype} {expected}")
             self.arrays[f.name] = arr
-        self.manifest = pd.read_parquet(self.root / "manifest.parquet")
-        if len(self.manifest) != self.num_scenarios:
-            raise StoreError(
-                f"{self.root / 'manifest.parquet'}: {len(self.manifest)} rows, schema says {self.num_scenarios}"
-            )
+        self.manifest, self.group_missing = _read_manifest(self.root / "manifest.parquet", self.num_scenarios)
         self.scenario_ids = self.manifest["scenario_id"].astype(str).to_numpy()
         self._row_of = {sid: i for i, sid in enumerate(self.scenario_ids)}
+
+    @property
+    def extra_columns(self) -> list[str]:
+        """Manifest columns beyond the contract's (kept by every reader and derived store)."""
+        return [c for c in self.manifest.columns if c not in MANIFEST_COLUMNS]
 
     def __len__(self) -> int:
         return self.num_scenarios
@@ -223,6 +281,92 @@ class ScenarioStore:
             yield self.batch(rows[i : i + batch_size])
 
 
+# Keys every schema.json must hold (what the reader and the content hash rely on).
+SCHEMA_KEYS = ("format", "format_version", "num_scenarios", "fields", "content_hash")
+
+
+def _read_schema(root: Path) -> dict:
+    path = root / "schema.json"
+    if not path.is_file():
+        raise StoreError(f"{root} is not a scenario store: {path.name} is missing")
+    try:
+        schema = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise StoreError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(schema, dict):
+        raise StoreError(f"{path}: expected a JSON object, got {type(schema).__name__}")
+    version = schema.get("format_version")
+    if "format" in schema and "format_version" in schema and (
+        schema["format"] != FORMAT_NAME or version != FORMAT_VERSION
+    ):
+        raise StoreError(
+            f"{path}: format {schema['format']!r} version {version!r}; this "
+            f"gradcurriculum reads {FORMAT_NAME!r} version {FORMAT_VERSION}. "
+            + ("Upgrade gradcurriculum to read it." if isinstance(version, int) and version > FORMAT_VERSION
+               else "Re-create the store with `gradcurriculum data` from its source.")
+        )
+    missing = [k for k in SCHEMA_KEYS if k not in schema]
+    if missing:
+        raise StoreError(f"{path}: missing key(s) {', '.join(map(repr, missing))} (expected {', '.join(SCHEMA_KEYS)})")
+    n = schema["num_scenarios"]
+    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+        raise StoreError(f"{path}: key 'num_scenarios' is {n!r}, expected a non-negative integer")
+    if not isinstance(schema["content_hash"], str):
+        raise StoreError(f"{path}: key 'content_hash' is {schema['content_hash']!r}, expected a hex string")
+    fields = schema["fields"]
+    if not isinstance(fields, dict):
+        raise StoreError(f"{path}: key 'fields' is {type(fields).__name__}, expected an object of field specs")
+    for f in FIELDS:
+        expected = {"shape": list(f.shape), "dtype": f.dtype.str}
+        if fields.get(f.name) != expected:
+            raise StoreError(f"{path}: fields.{f.name} is {fields.get(f.name)!r}, expected {expected}")
+    return schema
+
+
+def _is_strings(col: pd.Series) -> bool:
+    """A string column: a pandas string dtype, or object holding only str (and missing values)."""
+    if isinstance(col.dtype, pd.StringDtype):
+        return True
+    return col.dtype == object and all(isinstance(v, str) for v in col.dropna())
+
+
+def _read_manifest(path: Path, num_scenarios: int) -> tuple[pd.DataFrame, bool]:
+    """The manifest, checked; ``group`` filled with scenario_id when missing (older stores)."""
+    if not path.is_file():
+        raise StoreError(f"{path}: the manifest is missing")
+    try:
+        manifest = pd.read_parquet(path)
+    except (OSError, ValueError, pa.ArrowException) as e:
+        raise StoreError(f"{path}: cannot be read as a parquet manifest ({e})") from e
+    group_missing = "group" not in manifest.columns and "scenario_id" in manifest.columns
+    if group_missing:  # written before the column existed: each scenario is its own group
+        manifest["group"] = manifest["scenario_id"]
+    missing = [c for c in MANIFEST_COLUMNS if c not in manifest.columns]
+    if missing:
+        raise StoreError(f"{path}: missing required column(s) {', '.join(map(repr, missing))}")
+    for col in MANIFEST_COLUMNS:  # all "string" in the contract
+        if not _is_strings(manifest[col]):
+            raise StoreError(f"{path}: column {col!r} is {manifest[col].dtype}, expected strings")
+        manifest[col] = manifest[col].astype(MANIFEST_COLUMNS[col])
+    if len(manifest) != num_scenarios:
+        raise StoreError(f"{path}: {len(manifest)} rows, schema.json says num_scenarios={num_scenarios}")
+    ids = manifest["scenario_id"]
+    if ids.isna().any():
+        raise StoreError(f"{path}: column 'scenario_id' is empty at row {int(np.flatnonzero(ids.isna())[0])}")
+    dup = ids[ids.duplicated(keep=False)]
+    if len(dup):
+        first = dup.iloc[0]
+        rows = np.flatnonzero((ids == first).to_numpy()).tolist()
+        raise StoreError(f"{path}: column 'scenario_id' repeats {first!r} (rows {rows}); ids must be unique")
+    bad = ~manifest["split"].isin(SPLITS)
+    if bad.any():
+        value = manifest["split"][bad].iloc[0]
+        raise StoreError(
+            f"{path}: column 'split' holds {value!r} ({int(bad.sum())} rows), expected one of {', '.join(SPLITS)}"
+        )
+    return manifest, group_missing
+
+
 class ScenarioDataset(torch.utils.data.Dataset):
     """A torch Dataset over one split of a store; items are store rows.
 
@@ -250,6 +394,3 @@ class ScenarioDataset(torch.utils.data.Dataset):
     def collate(batch: ScenarioBatch | list[ScenarioBatch]) -> ScenarioBatch:
         return batch if isinstance(batch, ScenarioBatch) else ScenarioBatch.concat(batch)
 
-
-def open_store(root: str | Path) -> ScenarioStore:
-    return ScenarioStore(root)

@@ -281,11 +281,6 @@ def idm_free(v, v0, a_max, b_comf):
     return np.maximum(1.0 - x2 * x2, -b_comf / a_max)
 
 
-def idm_accel(v, v0, a_max, b_comf, inter):
-    """IDM acceleration [m/s^2] given the strongest braking term ``inter`` over all obstacles."""
-    return a_max * (idm_free(v, v0, a_max, b_comf) - inter)
-
-
 ACC_COOLNESS = 0.99  # c of the ACC model
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gradcurriculum.scenario.contract import GREEN, NUM_FUTURE, NUM_PAST, PEDESTRIAN, RED, UNKNOWN, YELLOW
+from gradcurriculum.scenario.contract import DT_S, GREEN, NUM_FUTURE, NUM_PAST, PEDESTRIAN, RED, UNKNOWN, YELLOW
 from gradcurriculum.scenario.features import WorldScene
 from gradcurriculum.sim.agents import (
     A_MAX,
@@ -31,7 +31,7 @@ from gradcurriculum.sim.expert import EGO_REAR_TO_CENTER, ego_state
 from gradcurriculum.sim.roads import RoadNetwork, SignalPlan
 
 DT_SIM = 0.2  # [s] dynamics step
-DT_REC = 0.1  # [s] recording step (contract.DT_S)
+DT_REC = DT_S  # [s] recording step
 T_START, T_REC, T_END = -4.0, -2.0, 8.0  # [s] simulation start, first recorded frame, last frame
 N_STEPS = int(round((T_END - T_START) / DT_SIM))  # 60 dynamics steps
 REC_FROM = int(round((T_REC - T_START) / DT_SIM))  # first recorded dynamics state

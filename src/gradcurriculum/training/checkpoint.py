@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -53,15 +54,29 @@ def list_epoch_checkpoints(ckpt_dir: str | Path) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
-def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The checkpoint dict, loaded with ``weights_only=True``; ``CheckpointError`` if unusable."""
-    path = Path(path)
+def _load(path: Path, mmap: bool = False):
+    """``torch.load(weights_only=True)`` (untrusted files never run code); ``CheckpointError`` naming the
+    file when it is missing or unreadable."""
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path} does not exist")
     try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
     except Exception as e:  # truncated zip, pickle of disallowed globals, not a torch file, ...
-        raise CheckpointError(f"{path}: corrupt or not a checkpoint ({type(e).__name__}: {str(e)[:200]})") from None
+        text = re.sub(r"\x1b\[[0-9;]*m", "", str(e))  # torch's messages run over lines, with colour codes
+        forbidden = re.search(r"Unsupported global: GLOBAL (\S+)", text)
+        if not zipfile.is_zipfile(path):
+            why = "not a torch zip archive (truncated, or another kind of file)"
+        elif forbidden:
+            why = f"it pickles {forbidden.group(1)}, which weights_only loading refuses"
+        else:
+            why = f"{type(e).__name__}: {(text.strip().splitlines() or [''])[0][:200]}"
+        raise CheckpointError(f"{path}: corrupt or not a checkpoint ({why})") from None
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """The checkpoint dict, loaded with ``weights_only=True``; ``CheckpointError`` if unusable."""
+    path = Path(path)
+    ckpt = _load(path)
     meta = ckpt.get(META_KEY) if isinstance(ckpt, dict) else None
     if not isinstance(meta, dict) or meta.get("format") != CKPT_FORMAT:
         raise CheckpointError(f"{path}: not a gradcurriculum checkpoint (no {META_KEY!r} entry)")
@@ -81,8 +96,16 @@ def is_resumable(ckpt: dict[str, Any]) -> bool:
 
 
 def has_training_state(path: Path) -> bool:
-    """``is_resumable`` of a checkpoint file, reading its keys only (memory-mapped, tensors untouched)."""
-    return is_resumable(torch.load(path, map_location="cpu", weights_only=True, mmap=True))
+    """``is_resumable`` of a checkpoint file, reading its keys only (memory-mapped, tensors untouched).
+
+    Loaded with ``weights_only=True`` like every checkpoint; a missing, corrupt or non-dict file is a
+    ``CheckpointError`` naming it.
+    """
+    path = Path(path)
+    ckpt = _load(path, mmap=True)
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"{path}: not a gradcurriculum checkpoint (a {type(ckpt).__name__}, not a dict)")
+    return is_resumable(ckpt)
 
 
 def write_weights_only(src: Path, dst: Path) -> None:

@@ -52,30 +52,43 @@ class MetricSums:
         return out
 
 
+class SchemaMismatchError(StoreError):
+    """A planner cannot consume a store's data (horizon, neighbour slots)."""
+
+
 def check_store_for_planner(store: ScenarioStore, config, where: str = "data") -> None:
-    """The store's schema must give the planner what its preset decodes (horizon, neighbours)."""
+    """The store's schema must give the planner what its preset decodes (horizon, neighbours).
+
+    The project's one store-fits-planner check (training, evaluation, closed loop and scoring call
+    it); ``SchemaMismatchError`` (a ``StoreError``) names the store, the field and both sizes.
+    """
     fields = store.schema.get("fields", {})
     horizon = fields.get("ego_future", {}).get("shape", [None])[0]
     neighbors = fields.get("neighbors_future", {}).get("shape", [None])[0]
     if horizon != config.horizon:
-        raise StoreError(
-            f"{where} {store.root}: ego_future has {horizon} steps, the planner preset plans {config.horizon}"
+        raise SchemaMismatchError(
+            f"{where} {store.root}: planner horizon {config.horizon} steps vs {horizon} steps in field ego_future"
         )
     if neighbors is None or neighbors < config.num_predicted:
-        raise StoreError(
-            f"{where} {store.root}: {neighbors} neighbour slots, the planner preset predicts {config.num_predicted}"
+        raise SchemaMismatchError(
+            f"{where} {store.root}: field neighbors_future has {neighbors} neighbour slots, the planner predicts "
+            f"{config.num_predicted}"
         )
 
 
 @torch.no_grad()
 def evaluate_model(model, store: ScenarioStore, split: str = "val", batch_size: int = 32,
-                   device: str | torch.device = "cpu") -> dict[str, float]:
+                   device: str | torch.device = "cpu", progress: bool = False) -> dict[str, float]:
     """Dataset-level metrics of ``model`` (put in eval mode) over one split of ``store``."""
+    from tqdm import tqdm
+
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     dataset = ScenarioDataset(store, split)
     model = model.to(device).eval()
     sums = MetricSums()
     rows = dataset.rows
-    for i in range(0, len(rows), batch_size):
+    for i in tqdm(range(0, len(rows), batch_size), desc=f"evaluate ({split})", unit="batch", disable=not progress):
         batch = store.batch(rows[i : i + batch_size]).to(device)
         output = model(batch)
         terms = per_scenario_loss(output, batch)
@@ -84,7 +97,7 @@ def evaluate_model(model, store: ScenarioStore, split: str = "val", batch_size: 
 
 
 def evaluate(ckpt: str | Path, data_dir: str | Path, split: str = "val", batch_size: int = 32,
-             preset: str | None = None, device: str = "cpu", baselines: bool = True) -> dict:
+             preset: str | None = None, device: str = "cpu", baselines: bool = True, progress: bool = False) -> dict:
     """Load a checkpoint and evaluate it on one split of a store, beside the reference planners.
 
     Returns ``{"loss", "loss_planning", "plan_ade", "plan_fde", "plan_ahe", "plan_fhe",
@@ -96,7 +109,7 @@ def evaluate(ckpt: str | Path, data_dir: str | Path, split: str = "val", batch_s
     model, meta = load_planner(ckpt, preset=preset)
     store = ScenarioStore(data_dir)
     check_store_for_planner(store, model.config)
-    result = evaluate_model(model, store, split, batch_size, device)
+    result = evaluate_model(model, store, split, batch_size, device, progress)
     out = {**result, "split": split, "checkpoint": str(ckpt), "epoch": meta.get("epoch"), "preset": meta.get("preset")}
     if baselines:
         out["baselines"], out["baselines_info"] = evaluate_baselines(

@@ -23,8 +23,8 @@ _EXPORTS = {
     "influence": ("LissaConfig", "lissa", "lissa_diagnostic", "score_influence"),
     "loss": ("score_loss",),
     "metadata": ("COMPOSITES", "FEATURES", "interaction_features", "score_metadata", "tiers"),
-    "scorer": ("SCORERS", "Scorer", "make_scorer", "register_scorer"),
-    "scores": ("ScoreError", "ScoreTable", "export_csv", "load_scores", "make_table", "read_scores", "write_scores"),
+    "scores": ("ScoreError", "ScoreFileError", "ScoreTable", "export_csv", "load_scores", "make_table", "read_scores",
+               "write_scores"),
     "tracin": ("PARAM_SUBSETS", "merge_shards", "planner_objective", "score_tracin"),
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}

@@ -4,7 +4,7 @@ p-values (``p_method`` says which): for n <= EXACT_MAX_N an exact permutation te
 n! pairings (scipy.stats.permutation_test); for n < ASYMPTOTIC_MIN_N a Monte-Carlo
 permutation test with PERMUTATIONS resamples (seeded); above that scipy's t-approximation.
 Figures are colour-blind safe (ColorBrewer RdBu for the diverging heatmap, Okabe-Ito tiers)
-and written as PNG and PDF.
+and written as PNG and PDF; every file is replaced atomically, so re-running keeps working.
 """
 
 from __future__ import annotations
@@ -18,12 +18,13 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from gradcurriculum import palette
 from gradcurriculum.valuation.scores import ScoreError, ScoreTable, coverage_error
 
 EXACT_MAX_N = 8
 ASYMPTOTIC_MIN_N = 50
 PERMUTATIONS = 9999
-OKABE_ITO = ("#0072B2", "#009E73", "#E69F00", "#D55E00")  # blue, green, orange, vermillion: tiers low..top
+OKABE_ITO = palette.TIERS  # blue, green, orange, vermillion: tiers low..top (the project's one palette)
 
 
 def spearman(x: np.ndarray, y: np.ndarray, seed: int = 0) -> tuple[float, float, str]:
@@ -84,10 +85,11 @@ def rho_matrix(pairs: pd.DataFrame, names: Sequence[str]) -> pd.DataFrame:
 
 
 def _save(fig, stem: Path) -> list[Path]:
-    out = [stem.with_suffix(".png"), stem.with_suffix(".pdf")]
-    fig.savefig(out[0], dpi=150, bbox_inches="tight")
-    fig.savefig(out[1], bbox_inches="tight")
-    return out
+    """PNG and PDF, each rendered to a temporary file beside its target and renamed into place."""
+    from gradcurriculum.io import save_figure_atomic
+
+    return [save_figure_atomic(fig, stem.with_suffix(".png"), dpi=150, bbox_inches="tight"),
+            save_figure_atomic(fig, stem.with_suffix(".pdf"), bbox_inches="tight")]
 
 
 def heatmap(matrix: pd.DataFrame, stem: Path) -> list[Path]:
@@ -139,8 +141,8 @@ def correlate(tables: dict[str, ScoreTable], out_dir: str | Path) -> dict:
     from gradcurriculum.io import write_text_atomic
 
     out_dir = Path(out_dir)
+    pairs = correlation_table(tables)  # before anything is written: bad input leaves no directory behind
     out_dir.mkdir(parents=True, exist_ok=True)
-    pairs = correlation_table(tables)
     write_text_atomic(out_dir / "correlations.csv", pairs.to_csv(index=False))
     md = ["| a | b | Spearman rho | p | p method | n |", "|---|---|---:|---:|---|---:|"]
     md += [f"| {r.a} | {r.b} | {r.rho:.3f} | {r.p:.3g} | {r.p_method} | {r.n} |" for r in pairs.itertuples()]

@@ -9,11 +9,10 @@ from pathlib import Path
 from torch import nn
 
 from gradcurriculum.scenario.store import ScenarioStore
+from gradcurriculum.training.evaluate import SchemaMismatchError, check_store_for_planner
 from gradcurriculum.valuation.scores import file_sha256
 
-
-class SchemaMismatchError(ValueError):
-    """A checkpoint's planner cannot consume the store's data (horizon, agent counts)."""
+__all__ = ["LoadedCheckpoint", "SchemaMismatchError", "check_fits_store", "load_checkpoint"]
 
 
 @dataclass
@@ -42,19 +41,12 @@ def load_checkpoint(path: str | Path, store: ScenarioStore | None = None) -> Loa
 
 
 def check_fits_store(model: nn.Module, meta: dict, store: ScenarioStore, where: str) -> None:
-    """The planner's horizon and decoded agents must match the store's field shapes."""
+    """The planner's horizon and decoded agents must match the store's field shapes
+    (``training.evaluate.check_store_for_planner``, the one such check), and a checkpoint trained on
+    other data is warned about."""
     config = getattr(model, "config", None)
-    fields = store.schema.get("fields", {})
-    future = fields.get("ego_future", {}).get("shape", [None])[0]
-    neighbors = fields.get("neighbors_future", {}).get("shape", [None])[0]
     if config is not None:
-        problems = []
-        if future is not None and config.horizon != future:
-            problems.append(f"planner horizon {config.horizon} steps vs {future} future steps in the store")
-        if neighbors is not None and config.num_predicted > neighbors:
-            problems.append(f"planner predicts {config.num_predicted} neighbours, the store holds {neighbors}")
-        if problems:
-            raise SchemaMismatchError(f"{where} does not match the data schema of {store.root}: " + "; ".join(problems))
+        check_store_for_planner(store, config, where=f"checkpoint {where} against data")
     data_hash = meta.get("data_hash")
     if data_hash and data_hash != store.content_hash:
         warnings.warn(f"{where} was trained on dataset {str(data_hash)[:12]}..., scoring store {store.root} "

@@ -1,4 +1,10 @@
-"""``gradcurriculum score ...``: each verb parses its options and calls one library function."""
+"""``gradcurriculum score ...``: each verb parses its options and calls one library function.
+
+Out-of-range numbers (batch sizes, counts, limits, threads) and unknown splits are refused by the
+option parser itself (usage error, exit code 2); library errors become one ``error: ...`` line
+(``gradcurriculum.cli._common.fail``). Every long verb (tracin, meta, loss, influence) takes
+``--progress/--no-progress``.
+"""
 
 from __future__ import annotations
 
@@ -13,13 +19,30 @@ app = typer.Typer(help="Value training scenarios: TracIn, metadata, loss, hybrid
 DATA = typer.Option(..., "--data", help="Scenario store directory.")
 OUT = typer.Option(..., "--out", help="Score file to write (.parquet; a .csv copy with --csv).")
 CONSTANT = typer.Option("error", "--constant", help="Constant scores: 'error' (default) or 'uniform' (score_norm 0.5).")
-PROGRESS = typer.Option(True, "--progress/--no-progress", help="Progress bars.")
+PROGRESS = typer.Option(True, "--progress/--no-progress", help="Progress bars (on stderr).")
+BATCH_HELP = "Scenarios per pass."
+LIMIT = typer.Option(None, min=1, help="Score only the first N training scenarios.")
 CSV = typer.Option(False, "--csv", help="Also write a CSV next to the parquet file.")
 
 
 def _fail(message: str) -> None:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=2)
+    from gradcurriculum.cli._common import fail  # lazily: gradcurriculum.cli imports this module
+
+    fail(message)
+
+
+def _known_split(value: str) -> str:
+    from gradcurriculum.scenario.contract import SPLITS
+
+    if value not in SPLITS:
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(SPLITS)}")
+    return value
+
+
+def _positive(value: float) -> float:
+    if not value > 0:
+        raise typer.BadParameter(f"{value!r} is not > 0")
+    return value
 
 
 def _errors():
@@ -57,10 +80,10 @@ def tracin(
     params: str = typer.Option("all", help="all | head (planning head only: a cheap approximation)."),
     val_filter: str = typer.Option(
         None, "--val-filter", help="pandas query on the manifest, e.g. \"scenario_type == 'cut_in'\"."),
-    limit: int = typer.Option(None, help="Score only the first N training scenarios."),
+    limit: int = LIMIT,
     shard: str = typer.Option(None, help="i/n: score the i-th of n blocks (merge them with `score merge`)."),
     weighting: str = typer.Option("lr", help="Checkpoint weights: lr (stored learning rate, else 1) | uniform."),
-    batch_size: int = typer.Option(16, help="Scenarios per pass."),
+    batch_size: int = typer.Option(16, min=1, help=BATCH_HELP),
     constant: str = CONSTANT,
     progress: bool = PROGRESS,
     csv: bool = CSV,
@@ -94,8 +117,8 @@ def meta(
     data: Path = DATA,
     out: Path = OUT,
     composite: str = typer.Option("paper", help="paper (mean of normalised features) | release (fixed weights)."),
-    split: str = typer.Option("train", help="Split to score."),
-    workers: int = typer.Option(1, min=1, help="Threads computing chunks of scenarios concurrently."),
+    split: str = typer.Option("train", "--split", callback=_known_split, help="Split to score: train | val | test."),
+    threads: int = typer.Option(1, "--threads", min=1, help="Threads computing chunks of scenarios concurrently."),
     constant: str = CONSTANT,
     progress: bool = PROGRESS,
     csv: bool = CSV,
@@ -103,7 +126,7 @@ def meta(
     """Metadata interaction difficulty: six features, a composite and tiers."""
     from gradcurriculum.valuation.metadata import score_metadata
 
-    _write(_run(score_metadata, data, composite=composite, split=split, constant=constant, workers=workers,
+    _write(_run(score_metadata, data, composite=composite, split=split, constant=constant, threads=threads,
                 progress=progress), out, csv)
 
 
@@ -112,7 +135,7 @@ def loss(
     data: Path = DATA,
     ckpt: Path = typer.Option(..., "--ckpt", help="Checkpoint."),
     out: Path = OUT,
-    batch_size: int = typer.Option(32, help="Scenarios per pass."),
+    batch_size: int = typer.Option(32, min=1, help=BATCH_HELP),
     constant: str = CONSTANT,
     progress: bool = PROGRESS,
     csv: bool = CSV,
@@ -135,8 +158,13 @@ def hybrid(
     from gradcurriculum.valuation.hybrid import hybrid as make_hybrid
     from gradcurriculum.valuation.scores import read_scores
 
+    invert = invert or []
+    for i in invert:
+        if not 0 <= i < len(files):
+            _fail(f"--invert {i}: no input at that position; positions are 0 to {len(files) - 1} "
+                  f"for the {len(files)} score files given")
     tables = [_run(read_scores, p) for p in files]
-    flags = [i in (invert or []) for i in range(len(tables))]
+    flags = [i in invert for i in range(len(tables))]
     _write(_run(make_hybrid, tables, names=[p.stem for p in files], invert=flags, constant=constant), out, csv)
 
 
@@ -145,18 +173,18 @@ def influence(
     data: Path = DATA,
     ckpt: Path = typer.Option(..., "--ckpt", help="Checkpoint."),
     out: Path = OUT,
-    depth: int = typer.Option(1000, help="LiSSA recursion steps per repetition."),
-    damping: float = typer.Option(0.1, help="LiSSA damping."),
-    scale: float = typer.Option(50_000.0, help="LiSSA scale (> largest Hessian eigenvalue)."),
-    repetitions: int = typer.Option(3, help="Independent LiSSA repetitions (the diagnostic compares them)."),
-    lissa_batch: int = typer.Option(8, help="Training scenarios per recursion step."),
+    depth: int = typer.Option(1000, min=1, help="LiSSA recursion steps per repetition."),
+    damping: float = typer.Option(0.1, min=0.0, help="LiSSA damping (>= 0)."),
+    scale: float = typer.Option(50_000.0, callback=_positive, help="LiSSA scale (> largest Hessian eigenvalue)."),
+    repetitions: int = typer.Option(3, min=1, help="Independent LiSSA repetitions (the diagnostic compares them)."),
+    lissa_batch: int = typer.Option(8, min=1, help="Training scenarios per recursion step."),
     seed: int = typer.Option(0, help="Seed of the recursion's mini-batch draws."),
     hvp: str = typer.Option("fwd-rev", help="fwd-rev (jvp of grad) | rev-rev (grad of grad)."),
     engine: str = typer.Option("jvp", help="jvp | vmap | loop for g_i . H^-1 g_val."),
     params: str = typer.Option("all", help="all | head."),
     val_filter: str = typer.Option(None, "--val-filter", help="pandas query on the manifest."),
-    limit: int = typer.Option(None, help="Score only the first N training scenarios."),
-    batch_size: int = typer.Option(16, help="Scenarios per scoring pass."),
+    limit: int = LIMIT,
+    batch_size: int = typer.Option(16, min=1, help="Scenarios per scoring pass."),
     constant: str = CONSTANT,
     progress: bool = PROGRESS,
     csv: bool = CSV,

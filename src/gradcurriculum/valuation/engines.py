@@ -201,12 +201,6 @@ ENGINES: dict[str, Callable[[Objective, Params, Batch], torch.Tensor]] = {
 }
 
 
-def register_engine(name: str, fn: Callable[[Objective, Params, Batch], torch.Tensor]) -> None:
-    if name in ENGINES:
-        raise KeyError(f"engine {name!r} already registered")
-    ENGINES[name] = fn
-
-
 def get_engine(name: str):
     if name not in ENGINES:
         raise KeyError(f"unknown engine {name!r}; known: {sorted(ENGINES)}")

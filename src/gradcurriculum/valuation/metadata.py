@@ -158,11 +158,11 @@ def _path_conflicts(ex_full: np.ndarray, ey_full: np.ndarray, ax: np.ndarray, ay
 
 
 def interaction_features(store: ScenarioStore, rows: np.ndarray | None = None, chunk_rows: int = 256,
-                         workers: int = 1, progress: bool = True) -> pd.DataFrame:
+                         threads: int = 1, progress: bool = True) -> pd.DataFrame:
     """The six features of ``rows`` (all rows if None), one column each, index = store row.
 
     Chunks of ``chunk_rows`` keep every (M, T) temporary in cache (256 rows: about twice the
-    throughput of 2048); ``workers`` threads compute chunks concurrently (numpy releases the
+    throughput of 2048); ``threads`` threads compute chunks concurrently (numpy releases the
     GIL), in order.
     """
     rows = np.arange(len(store)) if rows is None else np.asarray(rows, dtype=np.int64)
@@ -174,7 +174,7 @@ def interaction_features(store: ScenarioStore, rows: np.ndarray | None = None, c
         return pd.DataFrame(features_from_arrays(arrays), index=r)
 
     parts = []
-    with ThreadPoolExecutor(max(1, workers)) as pool, \
+    with ThreadPoolExecutor(max(1, threads)) as pool, \
             tqdm(total=len(rows), desc="metadata", unit="scn", disable=not progress, leave=False) as bar:
         for part in pool.map(chunk, range(0, len(rows), chunk_rows)):
             parts.append(part)
@@ -219,7 +219,7 @@ def tiers(scores: np.ndarray, percentiles=TIER_PERCENTILES) -> np.ndarray:
 
 
 def score_metadata(store: ScenarioStore | str | Path, composite: str = "paper", split: str | None = "train",
-                   constant: str = "error", chunk_rows: int = 256, workers: int = 1,
+                   constant: str = "error", chunk_rows: int = 256, threads: int = 1,
                    progress: bool = True) -> ScoreTable:
     """Interaction-difficulty score table of one split (or all rows with ``split=None``)."""
     t0 = time.perf_counter()
@@ -229,7 +229,7 @@ def score_metadata(store: ScenarioStore | str | Path, composite: str = "paper", 
     rows = store.rows(split)
     if len(rows) == 0:
         raise ValueError(f"store {store.root} has no {split!r} scenarios")
-    f = interaction_features(store, rows, chunk_rows, workers, progress)
+    f = interaction_features(store, rows, chunk_rows, threads, progress)
     score = COMPOSITES[composite](f)
     extra = {k: f[k].to_numpy() for k in FEATURES}
     extra["tier"] = tiers(score)

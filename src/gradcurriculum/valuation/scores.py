@@ -10,9 +10,14 @@ The provenance (method, direction, engine, checkpoints and their sha256, dataset
 hash, parameter subset, validation filter, wall time, ...) is JSON in the parquet schema
 metadata under the key ``gradcurriculum``, so it travels with the file.
 
-``load_scores(path, store)`` is the only way downstream code should read a score file: it
-rejects files whose ids do not cover the store's split exactly (naming missing and extra
-ids) and files with NaN scores.
+``read_scores(path)`` checks the file itself and raises ``ScoreFileError`` (a ``ScoreError``,
+so a ``ValueError``) naming the file and the key or column: not parquet, the metadata missing
+or not a JSON object, another ``format_version``, a required column (``REQUIRED_COLUMNS``)
+missing, null or duplicate ``scenario_id``s, a non-numeric or NaN/inf ``score`` or
+``score_norm``, a ``score_norm`` outside [0, 1]. So whatever feeds ``score_norm`` to a
+curriculum gets checked values. ``load_scores(path, store)`` is the only way downstream code
+should read a score file: on top of that it rejects files whose ids do not cover the store's
+split exactly (naming missing and extra ids).
 """
 
 from __future__ import annotations
@@ -34,8 +39,15 @@ META_KEY = b"gradcurriculum"
 SCORE_FORMAT_VERSION = 1
 
 
+REQUIRED_COLUMNS = ("scenario_id", "score", "score_norm")
+
+
 class ScoreError(ValueError):
     """A score table is invalid (NaN, constant, duplicate ids) or does not match a store."""
+
+
+class ScoreFileError(ScoreError):
+    """A score file cannot be read or fails its checks; the message names the file and the key or column."""
 
 
 @dataclass
@@ -121,23 +133,75 @@ def write_scores(table: ScoreTable, path: str | Path) -> Path:
 
 
 def read_scores(path: str | Path) -> ScoreTable:
-    """Read a score file without checking it against a store (see ``load_scores``)."""
+    """Read and check a score file, without a store (see the module docstring and ``load_scores``)."""
     path = Path(path)
     if not path.is_file():
-        raise ScoreError(f"{path}: no such score file")
+        raise ScoreFileError(f"{path}: no such score file")
     try:
         arrow = pq.read_table(path)
-    except (OSError, pa.ArrowInvalid) as e:
-        raise ScoreError(f"{path}: not a parquet score file ({e})") from e
-    raw = (arrow.schema.metadata or {}).get(META_KEY)
-    meta = json.loads(raw) if raw else {}
-    frame = arrow.to_pandas()
-    for col in ("scenario_id", "score"):
-        if col not in frame.columns:
-            raise ScoreError(f"{path}: column {col!r} is missing (columns: {list(frame.columns)})")
-    frame["scenario_id"] = frame["scenario_id"].astype("string")
-    check_scores(frame["scenario_id"].astype(str).to_numpy(), frame["score"].to_numpy(np.float64), where=str(path))
+        frame = arrow.to_pandas()
+    except (OSError, pa.ArrowException) as e:
+        raise ScoreFileError(f"{path}: not a parquet score file ({e})") from e
+    meta = _read_meta(path, arrow.schema.metadata or {})
+    missing = [c for c in REQUIRED_COLUMNS if c not in frame.columns]
+    if missing:
+        raise ScoreFileError(f"{path}: column {missing[0]!r} is missing; expected columns {list(REQUIRED_COLUMNS)} "
+                             f"(has {list(frame.columns)})")
+    ids = frame["scenario_id"]
+    if ids.isna().any() or (ids.astype(str) == "").any():
+        raise ScoreFileError(f"{path}: column 'scenario_id' has {int(ids.isna().sum() + (ids.astype(str) == '').sum())}"
+                             " null or empty id(s); expected a non-empty id per row")
+    frame["scenario_id"] = ids.astype("string")
+    dup = pd.Index(frame["scenario_id"].astype(str))
+    dup = dup[dup.duplicated()].unique()
+    if len(dup):
+        raise ScoreFileError(f"{path}: column 'scenario_id' has {len(dup)} duplicate id(s), e.g. {list(dup[:5])}; "
+                             "expected unique ids")
+    ids = frame["scenario_id"].astype(str).to_numpy()
+    for col, bounds in (("score", None), ("score_norm", (0.0, 1.0))):
+        frame[col] = _numeric_column(path, frame[col], col, ids, bounds)
     return ScoreTable(frame, meta)
+
+
+def _read_meta(path: Path, schema_meta: dict) -> dict:
+    """The provenance JSON, checked: present, a JSON object, this ``format_version``."""
+    raw = schema_meta.get(META_KEY)
+    key = META_KEY.decode()
+    if raw is None:
+        raise ScoreFileError(f"{path}: parquet metadata key {key!r} is missing; not a gradcurriculum score file")
+    try:
+        meta = json.loads(raw)
+    except ValueError as e:  # JSONDecodeError and UnicodeDecodeError
+        raise ScoreFileError(f"{path}: parquet metadata key {key!r} is not valid JSON ({e})") from e
+    if not isinstance(meta, dict):
+        raise ScoreFileError(f"{path}: parquet metadata key {key!r} is a JSON {type(meta).__name__}; "
+                             "expected an object")
+    version = meta.get("format_version")
+    if version is None:
+        raise ScoreFileError(f"{path}: metadata key 'format_version' is missing; expected {SCORE_FORMAT_VERSION}")
+    if type(version) is not int or version != SCORE_FORMAT_VERSION:
+        raise ScoreFileError(f"{path}: metadata key 'format_version' is {version!r}; this version reads format "
+                             f"{SCORE_FORMAT_VERSION} only")
+    return meta
+
+
+def _numeric_column(path: Path, col: pd.Series, name: str, ids: np.ndarray,
+                    bounds: tuple[float, float] | None) -> np.ndarray:
+    """``col`` as float64, or a ScoreFileError naming file, column and a few offending ids."""
+    if not pd.api.types.is_numeric_dtype(col) or pd.api.types.is_bool_dtype(col):
+        raise ScoreFileError(f"{path}: column {name!r} has dtype {col.dtype}; expected float64")
+    values = col.to_numpy(dtype=np.float64, na_value=np.nan)
+    bad = ~np.isfinite(values)
+    if bad.any():
+        raise ScoreFileError(f"{path}: column {name!r} has {int(bad.sum())} NaN/inf value(s), e.g. for "
+                             f"{list(ids[bad][:5])}; expected finite numbers")
+    if bounds is not None:
+        lo, hi = bounds
+        out = (values < lo) | (values > hi)
+        if out.any():
+            raise ScoreFileError(f"{path}: column {name!r} has {int(out.sum())} value(s) outside [{lo:g}, {hi:g}], "
+                                 f"e.g. {values[out][:3].tolist()} for {list(ids[out][:3])}")
+    return values
 
 
 def coverage_error(ids, expected, where: str, expected_what: str) -> str | None:

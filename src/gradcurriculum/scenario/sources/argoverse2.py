@@ -48,11 +48,17 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from gradcurriculum.scenario.contract import BICYCLE, NUM_FUTURE, NUM_PAST, PEDESTRIAN, VEHICLE
+from gradcurriculum.scenario.contract import BICYCLE, DT_S, NUM_PAST, PEDESTRIAN, VEHICLE
 from gradcurriculum.scenario.features import WorldScene, extract_features
-from gradcurriculum.scenario.sources._import import SourceImportReport, run_import
+from gradcurriculum.scenario.sources._import import (
+    CONVERSION_ERRORS,
+    SourceImportReport,
+    conversion_error,
+    run_import,
+)
 from gradcurriculum.scenario.sources._resample import robust_derivative
 from gradcurriculum.scenario.sources._route import connect_along_graph, match_path_to_lanes
+from gradcurriculum.scenario.splits import SplitSpec
 
 SOURCE = "argoverse2"
 NUM_STEPS = 110  # 11 s at 10 Hz
@@ -120,6 +126,16 @@ def _polyline(points, where: str, name: str) -> np.ndarray:
     return xy
 
 
+def _lane_id(v, where: str, name: str) -> int:
+    """A lane id (int, or a string of digits as the JSON keys are)."""
+    if isinstance(v, bool) or not isinstance(v, int | str):
+        raise Av2Error(f"{where}: field {name!r} is a {type(v).__name__}, expected an integer lane id")
+    try:
+        return int(v)
+    except ValueError:
+        raise Av2Error(f"{where}: field {name!r} = {v[:40]!r} is not an integer lane id") from None
+
+
 def read_map(path: Path) -> dict:
     """Drivable lanes (ids, centrelines, successors, neighbours) and crosswalk polygons."""
     try:
@@ -135,13 +151,21 @@ def read_map(path: Path) -> dict:
         name = f"lane_segments[{key!r}]"
         if not isinstance(seg, dict) or "centerline" not in seg or "lane_type" not in seg:
             raise Av2Error(f"{where}: field {name!r} needs 'centerline' and 'lane_type'")
+        if not isinstance(seg["lane_type"], str):
+            raise Av2Error(f"{where}: field {name + '.lane_type'!r} is a {type(seg['lane_type']).__name__}, "
+                           "expected str")
         if seg["lane_type"] not in DRIVABLE_LANE_TYPES:
             continue
-        lid = int(seg.get("id", key))
+        lid = _lane_id(seg.get("id", key), where, f"{name}.id")
         ids.append(lid)
         lanes.append(_polyline(seg["centerline"], where, f"{name}.centerline"))
-        successors[lid] = [int(s) for s in seg.get("successors") or ()]
-        neighbours[lid] = [int(seg[k]) for k in ("left_neighbor_id", "right_neighbor_id") if seg.get(k) is not None]
+        succ = seg.get("successors") or []
+        if not isinstance(succ, list):
+            raise Av2Error(f"{where}: field {name + '.successors'!r} is a {type(succ).__name__}, "
+                           "expected a list of ids")
+        successors[lid] = [_lane_id(s, where, f"{name}.successors") for s in succ]
+        neighbours[lid] = [_lane_id(seg[k], where, f"{name}.{k}") for k in ("left_neighbor_id", "right_neighbor_id")
+                           if seg.get(k) is not None]
     crosswalks = []
     for key, pc in raw["pedestrian_crossings"].items():
         name = f"pedestrian_crossings[{key!r}]"
@@ -204,7 +228,6 @@ def read_av2(scenario_dir: str | Path, split: str = "train") -> tuple[dict[str, 
         lanes=m["lanes"], lane_lights=None, crosswalks=m["crosswalks"],
         route_lanes=[by_id[i] for i in route_ids if i in by_id],
     )
-    assert scene.ego_pose.shape[0] == NUM_PAST + NUM_FUTURE
     sid = str(df["scenario_id"].iloc[0])
     meta = {
         "scenario_id": sid,
@@ -215,7 +238,7 @@ def read_av2(scenario_dir: str | Path, split: str = "train") -> tuple[dict[str, 
         "token": hashlib.sha1(f"{SOURCE}|{sid}".encode()).hexdigest()[:16],
         "group": sid,
         "source_scenario_id": sid,
-        "window_start_s": round(FIRST_STEP * 0.1, 3),
+        "window_start_s": round(FIRST_STEP * DT_S, 3),
         "source_rate_hz": 10.0,
     }
     return extract_features(scene), meta
@@ -238,6 +261,8 @@ def _convert(task: tuple[Path, str]):
         return [read_av2(d, split)], None
     except Av2Error as e:
         return None, str(e)
+    except CONVERSION_ERRORS as e:  # last resort: a field this reader does not check by name
+        return None, conversion_error(d, e)
 
 
 def import_av2_dir(
@@ -248,10 +273,13 @@ def import_av2_dir(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
+    split_spec: SplitSpec | None = None,
 ) -> SourceImportReport:
     """Convert every scenario directory under ``src_dir`` into a store (one sample each).
 
     Without ``skip_invalid`` the first bad scenario raises Av2Error and no store is written.
+    ``split_spec`` splits the store into train / val by group (the scenario id) as it is written.
     """
     tasks = [(d, split) for d in find_scenario_dirs(src_dir)]
-    return run_import(tasks, _convert, out_dir, Av2Error, "import av2", skip_invalid, workers, overwrite, progress)
+    return run_import(tasks, _convert, out_dir, Av2Error, "import av2", skip_invalid, workers, overwrite, progress,
+                      split_spec)

@@ -27,7 +27,13 @@ from tqdm import tqdm
 
 from gradcurriculum.io import publish_dir, temp_dir_beside
 from gradcurriculum.scenario.contract import FIELD_BY_NAME, FIELDS, NPZ_KEYS, validate_sample
-from gradcurriculum.scenario.sources._import import SourceImportReport, run_import
+from gradcurriculum.scenario.sources._import import (
+    CONVERSION_ERRORS,
+    SourceImportReport,
+    conversion_error,
+    run_import,
+)
+from gradcurriculum.scenario.splits import SplitSpec
 from gradcurriculum.scenario.store import ScenarioStore
 
 SOURCE = "gameformer_npz"
@@ -49,8 +55,10 @@ def read_npz(path: str | Path, split: str = "train") -> tuple[dict[str, np.ndarr
                     raise NpzError(f"{path}: missing key {key!r} (has {sorted(npz.files)})")
                 try:
                     raw[key] = npz[key]
-                except ValueError as e:  # object arrays need pickle: refused
-                    raise NpzError(f"{path}: key {key!r} is an object array (a pickle); refused ({e})") from None
+                except ValueError as e:
+                    what = ("is an object array (a pickle); refused" if "allow_pickle" in str(e)
+                            else "cannot be read")
+                    raise NpzError(f"{path}: key {key!r} {what} ({e})") from None
     except NpzError:
         raise
     except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
@@ -79,7 +87,10 @@ def read_npz(path: str | Path, split: str = "train") -> tuple[dict[str, np.ndarr
     for name in ("lanes", "crosswalks", "route_lanes"):
         element = (sample[name] != 0).any(axis=(1, 2))  # (E,)
         sample[f"{name}_valid"] = np.repeat(element[:, None], sample[name].shape[1], 1)
-    validate_sample(sample, where=str(path))
+    try:
+        validate_sample(sample, where=str(path))
+    except ValueError as e:
+        raise NpzError(str(e)) from None
 
     meta = {
         "scenario_id": path.stem,
@@ -116,6 +127,8 @@ def _read_or_error(item: tuple[Path, str]):
         return [read_npz(path, split)], None
     except NpzError as e:
         return None, str(e)
+    except CONVERSION_ERRORS as e:  # last resort: a field this reader does not check by name
+        return None, conversion_error(path, e)
 
 
 def import_npz_dir(
@@ -126,14 +139,17 @@ def import_npz_dir(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
+    split_spec: SplitSpec | None = None,
 ) -> SourceImportReport:
     """Convert a directory of GameFormer ``.npz`` files into a store.
 
     Without ``skip_invalid`` the first bad file raises NpzError and no store is written.
+    ``split_spec`` splits the store into train / val by group (the file) as it is written,
+    replacing the splits ``split_from_subdirs`` read.
     """
     files = find_npz_files(src_dir, split_from_subdirs)
     return run_import(files, _read_or_error, out_dir, NpzError, "import npz", skip_invalid, workers, overwrite,
-                      progress)
+                      progress, split_spec)
 
 
 def sample_to_npz_arrays(sample: dict[str, np.ndarray], map_name: str, token: str) -> dict[str, np.ndarray]:

@@ -73,7 +73,12 @@ from gradcurriculum.scenario.contract import (
     YELLOW,
 )
 from gradcurriculum.scenario.features import WorldScene, extract_features
-from gradcurriculum.scenario.sources._import import SourceImportReport, run_import
+from gradcurriculum.scenario.sources._import import (
+    CONVERSION_ERRORS,
+    SourceImportReport,
+    conversion_error,
+    run_import,
+)
 from gradcurriculum.scenario.sources._resample import (
     Resampler,
     finite_difference,
@@ -83,6 +88,7 @@ from gradcurriculum.scenario.sources._resample import (
 )
 from gradcurriculum.scenario.sources._route import match_path_to_lanes
 from gradcurriculum.scenario.sources._safe_pickle import UnsafePickleError, safe_load
+from gradcurriculum.scenario.splits import SplitSpec
 
 SOURCE = "scenarionet"
 WINDOW_STEPS = NUM_PAST + NUM_FUTURE  # 101 steps = 10 s at 10 Hz
@@ -133,7 +139,8 @@ def _field(d: dict, key: str, where: str, name: str, kind=dict):
         raise ScenarioNetError(f"{where}: missing field {name!r}")
     v = d[key]
     if kind is not None and not isinstance(v, kind):
-        raise ScenarioNetError(f"{where}: field {name!r} is a {type(v).__name__}, expected {kind.__name__}")
+        expected = " or ".join(k.__name__ for k in kind) if isinstance(kind, tuple) else kind.__name__
+        raise ScenarioNetError(f"{where}: field {name!r} is a {type(v).__name__}, expected {expected}")
     return v
 
 
@@ -150,12 +157,49 @@ def _array(v, where: str, name: str, ndim: int, n: int, min_cols: int = 1) -> np
     return a
 
 
+def _number(v, where: str, name: str, kind=float) -> float | int:
+    """One scalar field as ``kind``; ScenarioNetError naming the field if it is not a finite number."""
+    try:
+        x = kind(v.item() if isinstance(v, np.ndarray) and v.size == 1 else v)
+    except (TypeError, ValueError, OverflowError) as e:
+        raise ScenarioNetError(f"{where}: field {name!r} = {_short(v)} is not a number ({e})") from None
+    if not np.isfinite(x):
+        raise ScenarioNetError(f"{where}: field {name!r} = {x} is not finite")
+    return x
+
+
+def _short(v) -> str:
+    """A value for an error message: its repr, cut to 60 characters (never a RecursionError)."""
+    try:
+        r = repr(v)
+    except RecursionError:
+        r = f"<{type(v).__name__} nested too deeply>"
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def _text(md: dict, keys: tuple[str, ...], default: str) -> str:
+    """The first of ``keys`` that holds a non-empty string or integer, as text."""
+    for key in keys:
+        v = md.get(key)
+        if isinstance(v, np.ndarray) and v.ndim == 0:
+            v = v.item()
+        if isinstance(v, str | int | np.integer | np.str_) and not isinstance(v, bool) and str(v):
+            return str(v)
+    return default
+
+
 def source_times(sc: dict, where: str) -> np.ndarray:
     md = _field(sc, "metadata", where, "metadata")
     if md.get("ts") is not None:
-        ts = np.asarray(md["ts"], dtype=np.float64).reshape(-1)
+        try:
+            ts = np.asarray(md["ts"], dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError) as e:
+            raise ScenarioNetError(f"{where}: field 'metadata.ts' is not numeric ({e})") from None
     elif md.get("sample_rate") is not None and sc.get("length") is not None:
-        ts = np.arange(int(sc["length"])) * float(md["sample_rate"])
+        n = _number(sc["length"], where, "length", int)
+        if not 0 <= n <= 10**7:
+            raise ScenarioNetError(f"{where}: field 'length' = {n} is not a step count")
+        ts = np.arange(n) * _number(md["sample_rate"], where, "metadata.sample_rate")
     else:
         raise ScenarioNetError(f"{where}: missing field 'metadata.ts' (and no 'metadata.sample_rate' + 'length')")
     if ts.size < 2 or not np.all(np.isfinite(ts)) or not np.all(np.diff(ts) > 0):
@@ -191,10 +235,10 @@ def _read_track(tid, track, where: str, s: int, rs: Resampler, kind: int) -> _Tr
     return _Track(pose, vel, g_valid, size, kind)
 
 
-def _rear_axle_offset(md: dict) -> float:
+def _rear_axle_offset(md: dict, where: str) -> float:
     params = md.get("ego_vehicle_parameters")
     if isinstance(params, dict) and params.get("rear_axle_to_center") is not None:
-        return float(params["rear_axle_to_center"])
+        return _number(params["rear_axle_to_center"], where, "metadata.ego_vehicle_parameters.rear_axle_to_center")
     return REAR_AXLE_OFFSET_M.get(str(md.get("dataset", "")).lower(), DEFAULT_REAR_AXLE_OFFSET_M)
 
 
@@ -264,6 +308,8 @@ def scenario_windows(sc: dict, where: str, stride_s: float | None = None) -> lis
     if "sdc_id" not in md:
         raise ScenarioNetError(f"{where}: missing field 'metadata.sdc_id'")
     sdc = md["sdc_id"]
+    if not isinstance(sdc, str | int):
+        raise ScenarioNetError(f"{where}: field 'metadata.sdc_id' is a {type(sdc).__name__}, expected a track id")
     if sdc not in tracks:
         sdc = str(sdc) if str(sdc) in tracks else None
     if sdc is None:
@@ -278,7 +324,7 @@ def scenario_windows(sc: dict, where: str, stride_s: float | None = None) -> lis
                                f"{(WINDOW_STEPS - 1) * DT_S:.1f} s (2 s history + 8 s future)")
 
     ego = _read_track(sdc, tracks[sdc], where, s, rs, VEHICLE)
-    offset = _rear_axle_offset(md)
+    offset = _rear_axle_offset(md, where)
     if offset:
         fwd = np.stack([np.cos(ego.pose[:, 2]), np.sin(ego.pose[:, 2])], axis=1)  # (G, 2)
         left = np.stack([-fwd[:, 1], fwd[:, 0]], axis=1)
@@ -299,9 +345,7 @@ def scenario_windows(sc: dict, where: str, stride_s: float | None = None) -> lis
     lanes, lane_ids, crosswalks = _map(sc, where)
     lights = _lights(sc, where, s, rs, lane_ids)
 
-    step = None if stride_s is None else max(1, round(stride_s / DT_S))
-    if step is not None and stride_s <= 0:
-        raise ValueError(f"stride must be > 0 s, got {stride_s}")
+    step = None if stride_s is None else max(1, round(stride_s / DT_S))  # stride_s > 0: import_scenarionet_dir
     starts = [s0 for s0 in range(0, g - WINDOW_STEPS + 1, step or 1) if ego.valid[s0:s0 + WINDOW_STEPS].all()]
     if step is None:
         starts = starts[:1]
@@ -342,17 +386,19 @@ def read_scenarionet(
     where = str(path)
     sc = load_scenario(path)
     md = _field(sc, "metadata", where, "metadata")
-    sid = str(sc.get("id") or md.get("scenario_id") or md.get("id") or Path(path).stem)
+    sid = _text(sc, ("id",), "") or _text(md, ("scenario_id", "id"), Path(path).stem)
     ts = source_times(sc, where)
     rate = round(1.0 / float(np.median(np.diff(ts))), 3)
     items = []
+    map_name = _text(md, ("map", "map_name", "city"), "unknown")
+    scenario_type = _text(md, ("scenario_type",), "unknown")
     for scene, start in scenario_windows(sc, where, stride_s):
         sample = extract_features(scene)
         items.append((sample, {
             "scenario_id": f"{sid}_t{start:.1f}s",
             "source": SOURCE,
-            "map_name": str(md.get("map") or md.get("map_name") or md.get("city") or "unknown"),
-            "scenario_type": str(md.get("scenario_type") or "unknown"),
+            "map_name": map_name,
+            "scenario_type": scenario_type,
             "split": split,
             "token": _token(sid, start),
             "group": sid,  # windows of one source scenario overlap in time
@@ -392,6 +438,8 @@ def _convert(task: tuple[Path, float | None, str]):
         return read_scenarionet(path, stride_s, split), None
     except ScenarioNetError as e:
         return None, str(e)
+    except CONVERSION_ERRORS as e:  # last resort: a field this reader does not check by name
+        return None, conversion_error(path, e)
 
 
 def import_scenarionet_dir(
@@ -403,15 +451,17 @@ def import_scenarionet_dir(
     workers: int = 1,
     overwrite: bool = False,
     progress: bool = True,
+    split_spec: SplitSpec | None = None,
 ) -> SourceImportReport:
     """Convert a ScenarioNet database folder into a store (one or more windows per scenario).
 
     Without ``skip_invalid`` the first bad file raises ScenarioNetError and no store is written.
+    ``split_spec`` splits the store into train / val by group (the source scenario) as it is written.
     """
     if stride_s is not None and stride_s <= 0:
         raise ScenarioNetError(f"stride must be > 0 s, got {stride_s}")
     files = find_scenario_files(src_dir)
     tasks = [(p, stride_s, split) for p in files]
     return run_import(tasks, _convert, out_dir, ScenarioNetError, "import scenarionet",
-                      skip_invalid, workers, overwrite, progress)
+                      skip_invalid, workers, overwrite, progress, split_spec)
 

@@ -14,17 +14,21 @@ job reads only the frames its scenarios need and each worker loads a map once.
 
 from __future__ import annotations
 
+import os
 import shutil
+import sqlite3
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 from tqdm import tqdm
 
-from gradcurriculum.io import publish_dir, temp_dir_beside
+from gradcurriculum.io import temp_dir_beside
 from gradcurriculum.parallel import task_map
-from gradcurriculum.scenario.contract import MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, UNKNOWN
+from gradcurriculum.scenario.contract import MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, UNKNOWN, validate_sample
 from gradcurriculum.scenario.features import WorldScene, extract_features, wrap_angle
+from gradcurriculum.scenario.sources._import import CONVERSION_ERRORS, conversion_error
 from gradcurriculum.scenario.sources.gameformer_npz import sample_to_npz_arrays
 from gradcurriculum.scenario.sources.nuplan.gpkg import GpkgError, require_pyproj
 from gradcurriculum.scenario.sources.nuplan.logs import LogError, NuPlanLog, read_log
@@ -41,6 +45,7 @@ from gradcurriculum.scenario.sources.nuplan.selection import (
     parse_types,
     select_scenarios,
 )
+from gradcurriculum.scenario.splits import SplitError, SplitSpec
 from gradcurriculum.scenario.store import StoreWriter
 
 SOURCE = "nuplan"
@@ -49,6 +54,7 @@ STEPS = np.arange(NUM_PAST + NUM_FUTURE) - (NUM_PAST - 1)  # (101,) -20 ... 80
 DEFAULT_OFFSET_S = -3.0
 JOB_SIZE = 256  # scenarios per conversion job (a log with more is split)
 _ERRORS = (LogError, MapError, GpkgError)
+_LAST_RESORT = (*CONVERSION_ERRORS, sqlite3.Error)
 
 
 class NuPlanImportError(ValueError):
@@ -206,14 +212,23 @@ def convert_log_scenarios(
         nmap = load_map(opts.maps_root, log.map_name, opts.map_version)
     except _ERRORS as e:
         return [], [f"{e} [{len(items)} scenario(s) of this log skipped]"]
+    except _LAST_RESORT as e:  # a malformed value no reader check names
+        return [], [f"{conversion_error(log_path, e)} [{len(items)} scenario(s) of this log skipped]"]
     results, errors = [], []
     for f, scenario_type in items:
         try:
             scene, info = build_world_scene(log, nmap, f, opts.offset_s, opts.radius_m)
             sample = extract_features(scene, opts.radius_m)
+            where = f"{log_path}: scenario {info.token}"
+            try:
+                validate_sample(sample, where=where)
+            except ValueError as e:
+                raise LogError(str(e)) from None
             results.append((sample, scenario_meta(log, info, scenario_type, scene.ego_pose[scene.present], opts.split)))
         except _ERRORS as e:
             errors.append(str(e))
+        except _LAST_RESORT as e:
+            errors.append(f"{conversion_error(log_path, e)} (scenario at lidar_pc #{f})")
     return results, errors
 
 
@@ -229,6 +244,8 @@ def _scan_job(job):
         return find_candidates(log, types, remove_invalid_goals), None
     except LogError as e:
         return [], str(e)
+    except _LAST_RESORT as e:
+        return [], conversion_error(path, e)
 
 
 def find_db_files(db: str | Path | list) -> list[Path]:
@@ -280,13 +297,19 @@ def import_nuplan(
     map_version: str = DEFAULT_MAP_VERSION,
     offset_s: float = DEFAULT_OFFSET_S,
     split: str = "train",
+    split_spec: SplitSpec | None = None,
 ) -> NuPlanImportReport:
     """Convert nuPlan logs into a store (and optionally GameFormer .npz files).
 
     Without ``skip_invalid`` the first bad log, map or scenario raises NuPlanImportError and
-    nothing is published; with it, each one is reported in ``report.skipped``.
+    nothing is published; with it, each one is reported in ``report.skipped``. The store and
+    its ``npz_out`` are published together: both or neither. ``split_spec`` splits the store
+    into train / val by group (the log) as it is written; the .npz files then go to one
+    subdirectory per split, as ``data export-npz`` writes them.
     """
     require_pyproj()
+    if npz_out is not None:
+        _check_apart(Path(out_dir), Path(npz_out))
     files = find_db_files(db)
     type_list = parse_types(types)
     maps_root = Path(maps_root)
@@ -335,16 +358,25 @@ def import_nuplan(
             by_log.setdefault(c.log_path, []).append((c.frame, c.scenario_type))
         jobs = [(p, items[i : i + JOB_SIZE], opts) for p, items in by_log.items()
                 for i in range(0, len(items), JOB_SIZE)]
-        npz_tmp = temp_dir_beside(npz_out, overwrite) if npz_out is not None else None
+        # The store is published into a staging directory first, and from there together with the .npz.
+        stage = temp_dir_beside(out_dir, overwrite)
+        npz_tmp = None
         by_type: dict[str, int] = {}
+        seen: set[str] = set()
         try:
-            with StoreWriter(out_dir, overwrite=overwrite) as writer:
+            npz_tmp = temp_dir_beside(npz_out, overwrite) if npz_out is not None else None
+            with StoreWriter(stage / "store", split=split_spec) as writer:
                 results = imap(_convert_job, jobs)
                 with tqdm(total=len(selected), desc="convert nuplan", unit="scn", disable=not progress) as bar:
                     for (samples, errors), n in results:
                         for msg in errors:
                             fail_or_skip(msg)
                         for sample, meta in samples:
+                            if meta["scenario_id"] in seen:
+                                fail_or_skip(f"log {meta['log_name']}: field 'scenario_id' = {meta['scenario_id']!r} "
+                                             "is already in the store (the same log given twice?)")
+                                continue
+                            seen.add(meta["scenario_id"])
                             writer.add(sample, meta)
                             by_type[meta["scenario_type"]] = by_type.get(meta["scenario_type"], 0) + 1
                             if npz_tmp is not None:
@@ -353,13 +385,63 @@ def import_nuplan(
                         bar.update(n)
                 if len(writer) == 0:
                     raise NuPlanImportError(f"every selected scenario was invalid; skipped: {skipped}")
-            if npz_tmp is not None:
-                publish_dir(npz_tmp, npz_out)
-        except BaseException:
-            if npz_tmp is not None:
-                shutil.rmtree(npz_tmp, ignore_errors=True)
-            raise
+            if npz_tmp is not None and split_spec is not None:
+                _npz_into_split_dirs(npz_tmp, stage / "store")
+            _publish_together([(stage / "store", Path(out_dir))] +
+                              ([(npz_tmp, Path(npz_out))] if npz_tmp is not None else []))
+        except SplitError as e:
+            raise NuPlanImportError(f"{out_dir}: {e}; no store written") from None
+        finally:
+            for tmp in (stage, npz_tmp):
+                if tmp is not None:
+                    shutil.rmtree(tmp, ignore_errors=True)
     return NuPlanImportReport(
         logs=len(files), candidates=len(candidates), selected=len(selected),
         written=sum(by_type.values()), skipped=skipped, by_type=by_type,
     )
+
+
+def _check_apart(out_dir: Path, npz_out: Path) -> None:
+    """The store and the .npz directory must not be one directory or inside each other."""
+    a, b = out_dir.resolve(), npz_out.resolve()
+    if a == b or a in b.parents or b in a.parents:
+        raise NuPlanImportError(f"--npz-out {npz_out} and --out {out_dir} must be separate directories "
+                                "(neither inside the other)")
+
+
+def _npz_into_split_dirs(npz_dir: Path, store_dir: Path) -> None:
+    """Move each .npz into the subdirectory of its scenario's split (as ``export_npz_dir`` lays them out)."""
+    m = pd.read_parquet(store_dir / "manifest.parquet", columns=["map_name", "token", "split"])
+    for map_name, token, split in zip(m["map_name"], m["token"], m["split"], strict=True):
+        (npz_dir / str(split)).mkdir(exist_ok=True)
+        name = f"{map_name}_{token}.npz"
+        os.replace(npz_dir / name, npz_dir / str(split) / name)
+
+
+def _publish_together(pairs: list[tuple[Path, Path]]) -> None:
+    """Move each completed temporary directory to its target: all of them, or (on error) none.
+
+    Existing targets are moved aside first and put back if any move fails; they are deleted
+    only once every new directory is in place.
+    """
+    aside: list[tuple[Path, Path]] = []  # (old copy, target)
+    placed: list[tuple[Path, Path]] = []  # (tmp, target)
+    try:
+        for tmp, target in pairs:
+            if target.exists():
+                old = target.with_name(f".{target.name}.old-{os.getpid()}")
+                os.replace(target, old)
+                aside.append((old, target))
+            os.replace(tmp, target)
+            placed.append((tmp, target))
+    except BaseException:
+        undo = [(target, tmp) for tmp, target in reversed(placed)]  # back to the temporary name (caller removes)
+        undo += [(old, target) for old, target in reversed(aside)]
+        for src, dst in undo:
+            try:
+                os.replace(src, dst)
+            except OSError:  # keep undoing the others; the first error is the one raised
+                pass
+        raise
+    for old, _ in aside:
+        shutil.rmtree(old, ignore_errors=True)

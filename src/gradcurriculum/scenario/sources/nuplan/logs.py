@@ -117,29 +117,55 @@ def open_log(path: str | Path) -> sqlite3.Connection:
     path = Path(path)
     if not path.is_file():
         raise LogError(f"{path}: log database not found")
+    conn = None
     try:
         conn = sqlite3.connect(f"file:{path.resolve()}?mode=ro", uri=True)
         tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    except sqlite3.DatabaseError as e:
-        raise LogError(f"{path}: not a nuPlan log (not a readable SQLite database: {e})") from None
-    missing_tables = sorted(t for t in REQUIRED_COLUMNS if t not in tables)
-    if missing_tables:
-        conn.close()
-        raise LogError(f"{path}: not a nuPlan log: missing tables {missing_tables}")
-    for table, cols in REQUIRED_COLUMNS.items():
-        have = {r[1] for r in conn.execute(f'PRAGMA table_info("{table}")')}
-        missing = [c for c in cols if c not in have]
-        if missing:
+        missing_tables = sorted(t for t in REQUIRED_COLUMNS if t not in tables)
+        if missing_tables:
+            raise LogError(f"{path}: not a nuPlan log: missing tables {missing_tables}")
+        for table, cols in REQUIRED_COLUMNS.items():
+            have = {r[1] for r in conn.execute(f'PRAGMA table_info("{table}")')}
+            missing = [c for c in cols if c not in have]
+            if missing:
+                raise LogError(f"{path}: not a nuPlan log: table {table!r} lacks columns {missing}")
+    except (LogError, sqlite3.Error) as e:
+        if conn is not None:
             conn.close()
-            raise LogError(f"{path}: not a nuPlan log: table {table!r} lacks columns {missing}")
+        if isinstance(e, LogError):
+            raise
+        raise LogError(f"{path}: not a nuPlan log (not a readable SQLite database: {e})") from None
     return conn
 
 
 def _query(conn: sqlite3.Connection, path: Path, table: str, sql: str, params=()) -> list[tuple]:
     try:
         return conn.execute(sql, params).fetchall()
-    except sqlite3.DatabaseError as e:
+    except sqlite3.Error as e:
         raise LogError(f"{path}: reading table {table!r} failed ({e})") from None
+
+
+def _numbers(values, path: Path, table: str, column: str, dtype=np.float64) -> np.ndarray:
+    """One column of query rows as an array (None -> NaN for floats); LogError naming table and column.
+
+    SQLite keeps whatever type a row was written with, so a text or blob cell in a numeric
+    column reaches here as a str or bytes.
+    """
+    values = list(values)
+    try:
+        if dtype is np.float64:
+            return np.array([np.nan if v is None else v for v in values], dtype=np.float64).reshape(-1)
+        return np.array(values, dtype=dtype).reshape(-1)
+    except (TypeError, ValueError, OverflowError):
+        pass
+    for i, v in enumerate(values):
+        try:
+            dtype(np.nan if v is None and dtype is np.float64 else v)
+        except (TypeError, ValueError, OverflowError):
+            shown = repr(v) if len(repr(v)) <= 40 else repr(v)[:37] + "..."
+            raise LogError(f"{path}: table {table!r} column {column!r}: row {i} holds {shown}, expected "
+                           f"{'a number' if dtype is np.float64 else 'an integer'}") from None
+    raise LogError(f"{path}: table {table!r} column {column!r}: not {dtype.__name__} values")  # pragma: no cover
 
 
 def read_log(path: str | Path, agents: bool = True, frames=None) -> NuPlanLog:
@@ -171,8 +197,9 @@ def read_log(path: str | Path, agents: bool = True, frames=None) -> NuPlanLog:
         if not rows:
             raise LogError(f"{path}: table 'lidar_pc' has no {LIDAR_CHANNEL} frames")
         frame_token = np.array([r[0] for r in rows], dtype=object)
-        frame_ts = np.array([r[1] for r in rows], dtype=np.int64)
-        ego = np.array([[np.nan if v is None else v for v in r[3:13]] for r in rows], dtype=np.float64)
+        frame_ts = _numbers((r[1] for r in rows), path, "lidar_pc", "timestamp", np.int64)
+        ego = np.stack([_numbers((r[3 + j] for r in rows), path, "ego_pose", c)
+                        for j, c in enumerate(REQUIRED_COLUMNS["ego_pose"][1:])], axis=1)
         ego_ok = np.array([bool(r[13]) for r in rows]) & np.isfinite(ego).all(1)
         ego = np.nan_to_num(ego)
         ego_ok &= np.linalg.norm(ego[:, 2:6], axis=1) > 0
@@ -186,9 +213,11 @@ def read_log(path: str | Path, agents: bool = True, frames=None) -> NuPlanLog:
             ORDER BY s.name ASC""")
         scene_token = np.array([r[0] for r in scene_rows], dtype=object)
         goal = np.full((len(scene_rows), 3), np.nan)
-        for i, r in enumerate(scene_rows):
-            if all(v is not None for v in r[3:9]):
-                goal[i] = (r[3], r[4], float(quaternion_yaw(*r[5:9])))
+        if scene_rows:
+            g = np.stack([_numbers((r[3 + j] for r in scene_rows), path, "ego_pose", f"{c} (scene.goal_ego_pose_token)")
+                          for j, c in enumerate(("x", "y", "qw", "qx", "qy", "qz"))], axis=1)
+            has = np.isfinite(g).all(1) & (np.linalg.norm(g[:, 2:6], axis=1) > 0)
+            goal[has] = np.concatenate([g[has, :2], quaternion_yaw(*g[has, 2:6].T)[:, None]], axis=1)
         scene_index = pd.Index(scene_token)
         frame_scene = scene_index.get_indexer([r[2] for r in rows]).astype(np.int64)
 
@@ -242,7 +271,11 @@ def _read_agents_and_lights(conn, path: Path, log: NuPlanLog, frame_index: pd.In
     frame = frame_bytes.get_indexer(pd.Index(cols[0], dtype=object)).astype(np.int64)
     track, uniques = pd.factorize(pd.Index(cols[1], dtype=object))
     track_type = np.array([AGENT_CATEGORIES[track_cat[u]] for u in uniques], dtype=np.int64)
-    vals = np.array(cols[2:], dtype=np.float64).T.reshape(-1, 7)  # None -> NaN
+    try:
+        vals = np.array(cols[2:], dtype=np.float64).T.reshape(-1, 7)  # None -> NaN
+    except (TypeError, ValueError):  # a text or blob cell: name its column
+        vals = np.stack([_numbers(c, path, "lidar_box", name) for c, name in
+                         zip(cols[2:], ("x", "y", "yaw", "vx", "vy", "length", "width"), strict=True)], axis=1)
     ok = (frame >= 0) & np.isfinite(vals[:, :3]).all(1)
     vals[:, 3:] = np.nan_to_num(vals[:, 3:])
     order = np.flatnonzero(ok)[np.argsort(frame[ok], kind="stable")]
@@ -257,7 +290,8 @@ def _read_agents_and_lights(conn, path: Path, log: NuPlanLog, frame_index: pd.In
         FROM traffic_light_status AS tl {join.format(col="tl.lidar_pc_token")}""")
     cols = list(zip(*rows)) if rows else [()] * 3
     lf = frame_bytes.get_indexer(pd.Index(cols[0], dtype=object)).astype(np.int64)
-    conn_id = np.array([-1 if v is None else int(v) for v in cols[1]], dtype=np.int64)
+    conn_id = _numbers((-1 if v is None else v for v in cols[1]), path, "traffic_light_status", "lane_connector_id",
+                       np.int64)
     status = np.array([LIGHT_CODES.get(str(v).strip().lower(), UNKNOWN) for v in cols[2]], dtype=np.int64)
     order = np.flatnonzero(lf >= 0)[np.argsort(lf[lf >= 0], kind="stable")]
     log.light_frame, log.light_connector, log.light_status = lf[order], conn_id[order], status[order]

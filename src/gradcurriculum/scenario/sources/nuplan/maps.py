@@ -15,6 +15,7 @@ Each map is loaded once per process (``load_map`` caches it, failures included).
 from __future__ import annotations
 
 import json
+import sqlite3
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,14 +33,17 @@ class MapError(ValueError):
     """A map that is missing from the maps root, or unreadable."""
 
 
-def _fid(v) -> int | None:
-    """A ``*_fid`` attribute (int, float NaN, str or None) -> int or None."""
+def _fid(v, what: str = "fid") -> int | None:
+    """A ``*_fid`` attribute (int, float NaN, str or None) -> int or None; ValueError naming ``what``."""
     if v is None:
         return None
-    if isinstance(v, float):
-        return None if np.isnan(v) else int(v)
-    s = str(v).strip()
-    return int(float(s)) if s and s.lower() not in ("nan", "none", "null") else None
+    try:
+        if isinstance(v, float):
+            return None if np.isnan(v) else int(v)
+        s = v.decode("latin1").strip() if isinstance(v, bytes) else str(v).strip()
+        return int(float(s)) if s and s.lower() not in ("nan", "none", "null") else None
+    except (ValueError, OverflowError):
+        raise ValueError(f"{what} holds {str(v)[:40]!r}, expected an integer fid") from None
 
 
 @dataclass
@@ -141,8 +145,11 @@ def map_gpkg_path(maps_root: str | Path, map_name: str, map_version: str = DEFAU
         raise MapError(f"{meta_path}: maps metadata not found (is {root} a nuPlan maps root?)")
     try:
         meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
+    except (OSError, ValueError) as e:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         raise MapError(f"{meta_path}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise MapError(f"{meta_path}: expected a JSON object of map name -> {{'version': ...}}, got "
+                       f"{type(meta).__name__}")
     name = map_name.removesuffix(".gpkg")
     if name not in meta:
         raise MapError(f"map {name!r} is not in {meta_path} (it has {sorted(meta)})")
@@ -158,6 +165,17 @@ def map_gpkg_path(maps_root: str | Path, map_name: str, map_version: str = DEFAU
 def read_map(path: str | Path, name: str | None = None) -> NuPlanMap:
     """Read and reproject the layers of one ``map.gpkg``. Raises GpkgError naming file, layer, fid."""
     path = Path(path)
+    try:
+        return _read_map(path, name)
+    except GpkgError:
+        raise
+    except sqlite3.Error as e:
+        raise GpkgError(f"{path}: not a readable GeoPackage ({e})") from None
+    except (ValueError, TypeError, KeyError, IndexError, OverflowError) as e:  # a malformed attribute
+        raise GpkgError(f"{path}: {e}") from None
+
+
+def _read_map(path: Path, name: str | None) -> NuPlanMap:
     conn = open_gpkg(path)
     try:
         crs = read_meta(conn, path).get("projectedCoordSystem")
@@ -189,9 +207,9 @@ def read_map(path: str | Path, name: str | None = None) -> NuPlanMap:
         if g.geom_type != "LineString":
             raise GpkgError(f"{path}: layer 'baseline_paths' fid {bfid}: {g.geom_type}, expected LineString")
         xy = shapely.get_coordinates(g)
-        if (lf := _fid(lf)) is not None:
+        if (lf := _fid(lf, f"layer 'baseline_paths' fid {bfid} column 'lane_fid'")) is not None:
             lane_path[lf] = xy
-        elif (cf := _fid(cf)) is not None:
+        elif (cf := _fid(cf, f"layer 'baseline_paths' fid {bfid} column 'lane_connector_fid'")) is not None:
             conn_path[cf] = xy
 
     centerlines, ids, is_conn, rb_of = [], [], [], []
@@ -202,7 +220,8 @@ def read_map(path: str | Path, name: str | None = None) -> NuPlanMap:
         centerlines.append(lane_path[fid])
         ids.append(fid)
         is_conn.append(False)
-        rb_of.append(_fid(group) if _fid(group) is not None else -1)
+        group = _fid(group, f"layer 'lanes_polygons' fid {fid} column 'lane_group_fid'")
+        rb_of.append(group if group is not None else -1)
     exit_lane, entry_lane = {}, {}
     for fid, ex, en, group, g in zip(conns["fid"], conns["exit_lane_fid"], conns["entry_lane_fid"],
                                      conns["lane_group_connector_fid"], conn_geoms, strict=True):
@@ -213,11 +232,13 @@ def read_map(path: str | Path, name: str | None = None) -> NuPlanMap:
         centerlines.append(xy)
         ids.append(fid)
         is_conn.append(True)
-        rb_of.append(_fid(group) if _fid(group) is not None else -1)
-        if _fid(ex) is not None:
-            exit_lane[fid] = _fid(ex)
-        if _fid(en) is not None:
-            entry_lane[fid] = _fid(en)
+        layer_fid = f"layer 'lane_connectors' fid {fid} column"
+        group = _fid(group, f"{layer_fid} 'lane_group_connector_fid'")
+        rb_of.append(group if group is not None else -1)
+        if (ex := _fid(ex, f"{layer_fid} 'exit_lane_fid'")) is not None:
+            exit_lane[fid] = ex
+        if (en := _fid(en, f"{layer_fid} 'entry_lane_fid'")) is not None:
+            entry_lane[fid] = en
     short = [i for i, c in enumerate(centerlines) if len(c) < 2]
     if short:
         i = short[0]
