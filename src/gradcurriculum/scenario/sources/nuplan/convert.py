@@ -211,9 +211,9 @@ def convert_log_scenarios(
         log = read_log(log_path, agents=True, frames=needed)
         nmap = load_map(opts.maps_root, log.map_name, opts.map_version)
     except _ERRORS as e:
-        return [], [f"{e} [{len(items)} scenario(s) of this log skipped]"]
+        return [], [f"{e} [none of the log's {len(items)} scenario(s) converted]"]
     except _LAST_RESORT as e:  # a malformed value no reader check names
-        return [], [f"{conversion_error(log_path, e)} [{len(items)} scenario(s) of this log skipped]"]
+        return [], [f"{conversion_error(log_path, e)} [none of the log's {len(items)} scenario(s) converted]"]
     results, errors = [], []
     for f, scenario_type in items:
         try:
