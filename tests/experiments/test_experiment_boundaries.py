@@ -63,7 +63,7 @@ def _foreign_run_dir(out, method, seed):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("tracin_checkpoints=last", "key 'tracin_checkpoints': 'last' is not one of ('best', 'all')"),
+    ("tracin_checkpoints=last", "key 'tracin_checkpoints': 'last' is not one of ('final', 'best', 'all')"),
     ("mechanism=both", "key 'mechanism': 'both' is not one of ('loss', 'sampling')"),
     ("max_parallel=-1", "key 'max_parallel': must be >= 0, got -1"),
     ("closed_loop_replan_every=0", "key 'closed_loop_replan_every': must be >= 1, got 0"),
@@ -73,14 +73,14 @@ def _foreign_run_dir(out, method, seed):
 def test_grid_keys_are_validated(store, tmp_path, override, message):
     with pytest.raises(ConfigError, match=re.escape(message)):
         load_grid_config("tiny", grid_args(store, tmp_path / "g", override))
-    for ok in ("best", "all"):
+    for ok in ("final", "best", "all"):
         assert load_grid_config("tiny", grid_args(store, tmp_path / "g", f"tracin_checkpoints={ok}"))
 
 
 def test_grid_key_error_reaches_the_cli_as_bad_input(store, tmp_path):
     r = runner.invoke(app, ["experiment", "run", "--preset", "tiny", "--data", str(store), "--out", str(tmp_path / "g"),
                             "tracin_checkpoints=newest"])
-    assert r.exit_code == 2 and "tracin_checkpoints" in r.output and "'best', 'all'" in r.output
+    assert r.exit_code == 2 and "tracin_checkpoints" in r.output and "'final', 'best', 'all'" in r.output
 
 
 # ---------------------------------------------------------------- score files

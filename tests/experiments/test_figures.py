@@ -57,9 +57,10 @@ def test_quadrant_picks_one_per_quadrant(tmp_path):
     t, m = pd.Series(rng.random(100), index=ids), pd.Series(rng.random(100), index=ids)
     picks = figures.pick_quadrant_examples(t, m)
     assert len(picks) == 4
-    hi_hard = picks["high TracIn, hard"]
+    assert all(("Prop. 1" in q) != ("Eq. 1" in q) for q in picks), "each quadrant names the reading that upweights it"
+    hi_hard = picks[figures.PROPONENT + ", hard"]
     assert t[hi_hard] > t.median() and m[hi_hard] > m.median()
-    lo_easy = picks["low TracIn, easy"]
+    lo_easy = picks[figures.OPPONENT + ", easy"]
     assert t[lo_easy] < t.median() and m[lo_easy] < m.median()
     samples = [s for s, _ in make_items(4)]
     fig = figures.quadrant_examples(samples, list(picks))

@@ -92,3 +92,47 @@ def test_tables_without_baselines_are_unchanged(results, baselines):
     assert metrics_table(results, baselines=baselines.iloc[:0]).to_markdown() == plain.to_markdown()
     only_closed = metrics_table(results, baselines=baselines[baselines.metric == "cls_nr"])
     assert only_closed.reference_rows == 0, "a baseline without any of the table's metrics gets no row"
+
+
+def _paired(results, metric, a, b):
+    rows = results[results.metric == metric]
+    x, y = (rows[rows.method == m].set_index("seed")["value"] for m in (a, b))
+    return x.loc[sorted(x.index)].to_numpy(), y.loc[sorted(x.index)].to_numpy()
+
+
+def test_all_pairs_table_against_scipy(results):
+    """Every pair (the paper's Table V, TracIn vs metadata, among them), t and p as scipy's ttest_rel,
+    Holm by hand, each row the earlier-listed method minus the later."""
+    from scipy import stats
+
+    extra = results[results.method == "uniform"].assign(method="loss_spl", value=lambda d: d["value"] * 0.97)
+    four = pd.concat([results, extra])
+    t = comparisons_table(four, "plan_ade")
+    methods = list(pd.unique(four["method"]))
+    pairs = [(methods[i], methods[j]) for i in range(4) for j in range(i + 1, 4)]
+    assert list(t.frame.index) == [f"{a} - {b}" for a, b in pairs] and "tracin - metadata" in t.frame.index
+    p_values = []
+    for a, b in pairs:
+        x, y = _paired(four, "plan_ade", a, b)
+        ref = stats.ttest_rel(x, y)
+        ci = ref.confidence_interval(0.95)
+        row = t.frame.loc[f"{a} - {b}"]
+        assert row["t"] == f"{ref.statistic:.2f}" and row["p (t)"] == f"{ref.pvalue:.3g}"
+        assert row["mean diff"] == f"{(x - y).mean():+.3f}" and row["95% CI"] == f"[{ci.low:+.3f}, {ci.high:+.3f}]"
+        assert row["d_z"] == f"{(x - y).mean() / (x - y).std(ddof=1):+.2f}"
+        p_values.append(ref.pvalue)
+    order = np.argsort(p_values)  # Holm step-down: (m - rank) * p, running maximum, capped at 1
+    holm = np.minimum(1, np.maximum.accumulate([(len(order) - r) * p_values[i] for r, i in enumerate(order)]))
+    for r, i in enumerate(order):
+        assert t.frame.loc[f"{pairs[i][0]} - {pairs[i][1]}", "p (Holm)"] == f"{holm[r]:.3g}"
+    assert "all pairs of methods" in t.caption
+
+
+def test_exact_permutation_p_by_hand():
+    """n = 3 paired differences (0.3, 0.1, -0.05), observed |sum| 0.35. The 8 sign patterns give
+    |sum| = 0.45, 0.35, 0.25, 0.15, each twice (a pattern and its mirror): 4 of 8 reach 0.35, p = 0.5."""
+    rows = [{"method": m, "seed": s, "metric": "plan_ade", "value": v}
+            for s, (a, b) in enumerate([(1.3, 1.0), (1.1, 1.0), (0.95, 1.0)]) for m, v in (("a", a), ("b", b))]
+    t = comparisons_table(pd.DataFrame(rows), "plan_ade")
+    assert t.frame.loc["a - b", "p (perm.)"] == "0.5"
+    assert t.frame.loc["a - b", "mean diff"] == f"{0.35 / 3:+.3f}"

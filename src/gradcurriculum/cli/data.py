@@ -184,6 +184,38 @@ def data_filter(
     _echo_counts(path)
 
 
+@app.command("corrupt")
+def data_corrupt(
+    store_dir: Path = typer.Argument(..., help="A store directory with a train split (synthetic or imported)."),
+    out: Path = typer.Option(..., "--out", help="Store directory to create."),
+    fraction: float = typer.Option(..., "--fraction", help="Share of the training scenarios to corrupt (0 < F <= 1)."),
+    kind: str = typer.Option(..., "--kind", help="swap-future | noisy-future | reverse-turn | stale-map "
+                             "(fields and rules: gradcurriculum/scenario/corrupt.py)."),
+    seed: int = typer.Option(..., "--seed", help="Seed of the choice of scenarios, partners and noise."),
+    sigma: float = typer.Option(None, "--sigma", help="noisy-future: noise std [m] (default 2)."),
+    overwrite: bool = OVERWRITE,
+) -> None:
+    """Copy a store with round(F x n_train) training scenarios corrupted (known-answer validation).
+
+    Validation and test rows are copied byte for byte. The manifest gets a bool column
+    `corrupted`, schema.json a `corruption` block (kind, fraction, seed, sigma, counts).
+    """
+    from gradcurriculum.scenario.corrupt import CorruptError, corrupt_store
+    from gradcurriculum.scenario.store import StoreError
+
+    try:
+        path, block = corrupt_store(store_dir, out, kind, fraction, seed, sigma, overwrite)
+    except (CorruptError, StoreError, FileExistsError) as e:
+        fail(str(e))
+    typer.echo(f"corrupted {block['num_corrupted']} of {block['num_train']} training scenarios ({kind}; "
+               f"{block['num_qualified']} qualify, {block['num_requested']} asked)")
+    if block["shortfall"]:
+        typer.secho(f"note: only {block['num_corrupted']} could be corrupted, fewer than the "
+                    f"{block['num_requested']} asked (recorded as shortfall in schema.json)",
+                    fg=typer.colors.YELLOW, err=True)
+    _echo_counts(path)
+
+
 def _echo_counts(path: Path) -> None:
     from gradcurriculum.scenario.store import ScenarioStore
 

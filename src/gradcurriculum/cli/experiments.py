@@ -27,9 +27,10 @@ def experiment_run(
     ctx: typer.Context,
     data: Path = typer.Option(..., "--data", help="Scenario store with train and val splits."),
     out: Path = typer.Option(..., "--out", help="Grid directory (runs/<grid>)."),
-    preset: str = typer.Option("demo", help="Grid preset: tiny (tests), demo (2-core CPU), cpu (hours), paper (GPUs)."),
+    preset: str = typer.Option("demo", help="Grid preset: tiny (tests), demo (2-core CPU), cpu (hours), paper (GPUs), "
+                                "known-answer (a `data corrupt` store, 6 seeds, with the oracle)."),
     methods: str = typer.Option(None, help="Comma-separated methods (default: the paper's set, both TracIn signs)."),
-    seeds: str = typer.Option(None, help="Comma-separated seeds (default 3407,42,2024)."),
+    seeds: str = typer.Option(None, help="Comma-separated seeds (default: the preset's, mostly 3407,42,2024)."),
     backend: str = typer.Option("local", help="local (process pool) or ray."),
     address: str = typer.Option(None, help="Ray cluster address (default: start a local Ray instance)."),
     progress: bool = PROGRESS,
@@ -145,16 +146,27 @@ def stats(
 def report(
     runs_dir: Path = typer.Argument(..., help="Grid directory (with results.parquet)."),
     out: Path = typer.Option(None, "--out", help="Report directory (default: RUNS_DIR/report)."),
+    metrics: str = typer.Option(None, "--metrics", help="Comma-separated metrics, one all-pairs comparison table "
+                                "each (default: the grid's report_metrics key, plan_ade)."),
 ) -> None:
-    """Write report.md and a self-contained report.html with every table and figure."""
+    """Write report.md and a self-contained report.html with every table and figure.
+
+    Reads the grid directory only (never the store or a checkpoint): figures whose artifacts the
+    grid did not write are listed with the reason.
+    """
     from gradcurriculum.experiments.grid import GridError
     from gradcurriculum.experiments.report import build_report
 
+    chosen = [m.strip() for m in metrics.split(",") if m.strip()] if metrics else None
+    if metrics is not None and not chosen:
+        fail(f"--metrics: expected comma-separated metric names, got {metrics!r}")
     try:
-        rep = build_report(runs_dir, out or runs_dir / "report")
+        rep = build_report(runs_dir, out or runs_dir / "report", metrics=chosen)
     except GridError as e:
         fail(str(e))
     typer.echo(f"wrote {rep.out / 'report.html'} ({len(rep.tables)} tables, {len(rep.figures)} figures)")
+    for w in rep.warnings:
+        typer.secho(f"warning: missing: {w}", fg=typer.colors.YELLOW, err=True)
 
 
 @app.command("demo")

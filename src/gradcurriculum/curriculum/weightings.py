@@ -5,6 +5,12 @@
   ``high`` = proponents, the paper's prose; ``low`` = opponents, the code release).
 - ``SelectionWeighting``: hard selection, training only on a fraction k of the scenarios
   (top, bottom or random by a score): the paper's negative result and its controls.
+  ``SubsetWeighting``: training only on a given set of scenario ids (the oracle control, which
+  drops the scenarios a known-answer store marks corrupted). Both work under either mechanism:
+  the trainer restricts the split to ``train_subset`` (``training.data.EpochWeights``), so
+  ``loss`` visits each kept scenario once per epoch and ``sampling`` draws as many scenarios
+  as were kept, uniformly with replacement among them (weight 1 each): the same number of
+  steps per epoch either way, and never a scenario outside the subset.
 - ``SelfPacedWeighting``: true self-paced learning (Kumar et al. 2010), easy first. At the
   start of each epoch the trainer hands it every training scenario's loss under the
   current model; scenarios whose loss is below the q(e)-quantile are in (hard SPL, weight 1,
@@ -64,10 +70,8 @@ class ScheduledWeighting:
 class SelectionWeighting:
     """Train only on ``round(fraction * n)`` scenarios of the split: the top, bottom or a random k."""
 
-    mechanism = "loss"
-
     def __init__(self, scores: pd.Series | None, fraction: float = 0.2, which: str = "top", seed: int = 0,
-                 name: str = "scores"):
+                 name: str = "scores", mechanism: str = "loss"):
         if not 0 < fraction <= 1:
             raise ValueError(f"selection fraction must be in (0, 1], got {fraction}")
         if which not in ("top", "bottom", "random"):
@@ -76,6 +80,7 @@ class SelectionWeighting:
             raise ValueError(f"{which}-k selection needs a score table")
         self.scores = None if scores is None else scores.set_axis(scores.index.astype(str)).astype(np.float64)
         self.fraction, self.which, self.seed, self.name = fraction, which, seed, name
+        self.mechanism = _check_mechanism(mechanism)
 
     def train_subset(self, scenario_ids: np.ndarray) -> np.ndarray:
         """(n,) bool: which scenarios of the split are trained on (the same every epoch)."""
@@ -95,7 +100,28 @@ class SelectionWeighting:
         return np.ones(len(scenario_ids), dtype=np.float64)
 
     def __repr__(self) -> str:
-        return f"SelectionWeighting({self.name}, {self.which}-{self.fraction:g})"
+        return f"SelectionWeighting({self.name}, {self.which}-{self.fraction:g}, {self.mechanism!r})"
+
+
+class SubsetWeighting:
+    """Train only on the scenarios of ``keep_ids`` (ids of the split outside it are dropped)."""
+
+    def __init__(self, keep_ids, mechanism: str = "loss", name: str = "subset"):
+        self.keep_ids = frozenset(np.asarray(list(keep_ids)).astype(str).tolist())
+        if not self.keep_ids:
+            raise ValueError(f"{name}: the subset to train on is empty")
+        self.name, self.mechanism = name, _check_mechanism(mechanism)
+
+    def train_subset(self, scenario_ids: np.ndarray) -> np.ndarray:
+        """(n,) bool: which scenarios of the split are trained on (the same every epoch)."""
+        return np.isin(np.asarray(scenario_ids).astype(str), list(self.keep_ids))
+
+    def weights(self, scenario_ids: np.ndarray, epoch: int) -> np.ndarray:
+        """Weight 1: the trainer asks only about the scenarios ``train_subset`` kept."""
+        return np.ones(len(scenario_ids), dtype=np.float64)
+
+    def __repr__(self) -> str:
+        return f"SubsetWeighting({self.name}, {len(self.keep_ids)} ids, {self.mechanism!r})"
 
 
 class SelfPacedWeighting:

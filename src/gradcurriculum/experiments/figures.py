@@ -168,12 +168,17 @@ def quadrant_examples(samples: list[dict], titles: list[str]):
     return fig
 
 
+# Which reading of the paper upweights each TracIn side (README "TracIn sign"), so a quadrant title says it.
+PROPONENT = "high TracIn (proponent; Prop. 1 reading upweights)"
+OPPONENT = "low TracIn (opponent; Eq. 1 / Alg. 1 reading upweights)"
+
+
 def pick_quadrant_examples(tracin: pd.Series, metadata: pd.Series) -> dict[str, str]:
     """The scenario deepest in each quadrant (by percentile ranks): {quadrant label: scenario_id}."""
     joined = pd.concat({"t": tracin.rank(pct=True), "m": metadata.rank(pct=True)}, axis=1).dropna()
     picks = {}
-    for label, (st, sm) in {"high TracIn, hard": (1, 1), "high TracIn, easy": (1, -1),
-                            "low TracIn, hard": (-1, 1), "low TracIn, easy": (-1, -1)}.items():
+    for label, (st, sm) in {PROPONENT + ", hard": (1, 1), PROPONENT + ", easy": (1, -1),
+                            OPPONENT + ", hard": (-1, 1), OPPONENT + ", easy": (-1, -1)}.items():
         depth = st * (joined["t"] - 0.5) + sm * (joined["m"] - 0.5)
         inside = joined[(st * (joined["t"] - 0.5) > 0) & (sm * (joined["m"] - 0.5) > 0)]
         if len(inside):

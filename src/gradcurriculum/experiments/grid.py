@@ -48,7 +48,7 @@ METRICS = {
     "pred_ade_top": "val_pred_ade_top", "pred_fde_top": "val_pred_fde_top", "val_loss": "val_loss",
 }
 BACKENDS = ("local", "ray")
-TRACIN_CHECKPOINTS = ("best", "all")
+TRACIN_CHECKPOINTS = ("final", "best", "all")
 
 
 @dataclass
@@ -72,7 +72,12 @@ class GridConfig:
     # Valuation
     tracin_engine: str = "jvp"
     tracin_params: str = "all"
-    tracin_checkpoints: str = "best"  # best: single checkpoint (the paper) | all: TracInCP over epoch checkpoints
+    # Which checkpoints of the reference run TracIn reads (recorded as "tracin_checkpoints" in the score
+    # files): final = its last epoch checkpoint with eta = 1 (the paper's setting, the default of every
+    # preset) | best = its best-validation checkpoint (best.ckpt, or reference_ckpt as given) |
+    # all = TracInCP over every epoch checkpoint, each weighted by its learning rate. The loss score
+    # reads the same single checkpoint (best.ckpt under all), so the two describe one model.
+    tracin_checkpoints: str = "final"
     # Closed loop (synthetic stores only): each finished run is also driven in the simulator
     closed_loop: bool = False
     closed_loop_limit: int = 16  # validation scenarios (0 = all)
@@ -81,6 +86,8 @@ class GridConfig:
     # Training: overrides applied on top of the preset's (key=value, as for `gradcurriculum train`)
     train: list[str] = field(default_factory=list)
     progress: bool = True
+    # Report: one all-pairs comparison table per metric (results metrics; `report --metrics` overrides)
+    report_metrics: list[str] = field(default_factory=lambda: ["plan_ade"])
 
 
 # The recipe that makes the small planners learn within CPU budgets (measured in the closing note of
@@ -110,10 +117,25 @@ GRID_PRESETS: dict[str, dict] = {
     "cpu": {"train": ["preset=cpu", *LEARNING_RECIPE, "epochs=6", "batch_size=16", "accumulate=1", "lr=1e-3",
                       "warmup_steps=100"],
             "e_warm": 1, "e_ramp": 4},
-    # The paper: GameFormer 9.96M, 20 epochs, AdamW 1e-4 / 1e-4, x0.5 every 5, 8 x 4, FP16 on GPUs.
+    # The paper: GameFormer 9.96M, 20 epochs, AdamW 1e-4 / 1e-4, x0.5 every 5, 8 x 4, FP16 on GPUs. Both sign
+    # readings of TracIn (methods.py): the default set plus the opponent-side hard selection and hybrid.
     "paper": {"train": ["preset=paper", "epochs=20", "batch_size=8", "accumulate=4", "lr=1e-4",
                         "lr_step_epochs=5", "precision=16-mixed"],
-              "e_warm": 3, "e_ramp": 8},
+              "e_warm": 3, "e_ramp": 8, "tracin_checkpoints": "final",
+              "methods": [*DEFAULT_METHODS, "tracin_bottom20", "hybrid_opponents"]},
+}
+# Known-answer validation (issue 16): the demo's training recipe on a store from `data corrupt` (the grid
+# refuses a store without the `corrupted` column), both TracIn readings, and the oracle control that drops
+# the corrupted scenarios. A preset of its own, not the demo: the demo's time budget belongs to the
+# planner-learning issue. Six seeds, because the two-sided exact sign-flip test over n paired seeds cannot
+# go below 2 / 2^n (n = 6: p >= 0.03125). No closed loop (closed_loop=true adds it): the known answer is
+# an open-loop comparison, oracle vs uniform on planADE.
+KNOWN_ANSWER = "known-answer"
+GRID_PRESETS[KNOWN_ANSWER] = {
+    **{k: v for k, v in GRID_PRESETS["demo"].items() if k != "closed_loop"},
+    "methods": ["uniform", "tracin_proponents", "tracin_opponents", "loss_spl", "metadata", "tracin_top20",
+                "tracin_bottom20", "hybrid_opponents", "oracle"],
+    "seeds": [3407, 42, 2024, 7, 123, 777],
 }
 
 
@@ -223,7 +245,8 @@ def execute_run(spec: RunSpec) -> RunOutcome:
             return RunOutcome(spec.method, spec.seed, "skipped", 0.0)
         scores = {name: read_score_norm(path, store) for name, path in spec.score_files.items()}
         weighting = build_weighting(get_method(spec.method), scores, Schedule(spec.e_warm, spec.e_ramp, spec.w_max),
-                                    spec.mechanism, seed=spec.seed, spl_start_fraction=spec.spl_start_fraction)
+                                    spec.mechanism, seed=spec.seed, spl_start_fraction=spec.spl_start_fraction,
+                                    manifest=store.manifest)
         cfg = load_config("paper", [*spec.train_overrides, f"data={spec.data}", f"out={run_dir}",
                                     f"seed={spec.seed}", f"weighting={spec.mechanism}", "progress_bar=false"])
         failed.unlink(missing_ok=True)
@@ -343,7 +366,8 @@ def _grid_identity(cfg: GridConfig) -> dict:
     """The fields that decide what the grid's runs compute (methods and seeds may grow)."""
     d = dataclasses.asdict(cfg)
     for k in ("methods", "seeds", "backend", "address", "max_parallel", "threads_per_run", "progress", "out",
-              "closed_loop", "closed_loop_limit", "closed_loop_horizon_s", "closed_loop_replan_every"):
+              "closed_loop", "closed_loop_limit", "closed_loop_horizon_s", "closed_loop_replan_every",
+              "report_metrics"):
         d.pop(k)
     d["train"] = _effective_overrides(d["train"])
     return d
@@ -352,6 +376,27 @@ def _grid_identity(cfg: GridConfig) -> dict:
 def _effective_overrides(overrides: list[str]) -> dict[str, str]:
     """key=value overrides as {key: value}, the last of repeated keys winning (as in load_config)."""
     return dict(o.split("=", 1) for o in overrides)
+
+
+def check_known_answer_store(cfg: GridConfig) -> None:
+    """The oracle method and the known-answer preset need the store's bool ``corrupted`` column
+    (``data corrupt``): refuse a store without it before anything is trained or written."""
+    from gradcurriculum.experiments.methods import ORACLE_COLUMN, clean_ids
+    from gradcurriculum.scenario.store import ScenarioStore
+
+    oracles = [m for m in cfg.methods if get_method(m).kind == "oracle"]
+    if not oracles and cfg.preset != KNOWN_ANSWER:
+        return
+    why = f"method {oracles[0]!r}" if oracles else f"preset {KNOWN_ANSWER!r}"
+    store = ScenarioStore(cfg.data)
+    try:
+        clean = clean_ids(store.manifest, f"store {store.root}")
+    except ValueError as e:
+        raise GridError(f"{e} ({why})") from None
+    train_ids = store.scenario_ids[store.rows("train")]
+    if oracles and not pd.Index(train_ids).isin(clean).any():
+        raise GridError(f"store {store.root}: every training scenario is marked {ORACLE_COLUMN!r}; "
+                        f"{why} has nothing to train on")
 
 
 def check_grid_dir(cfg: GridConfig) -> None:
@@ -404,9 +449,14 @@ def read_score_norm(path: str | Path, store) -> pd.Series:
 
 def needed_scores(methods: list[str]) -> set[str]:
     need = {get_method(m).score for m in methods} - {None}
-    if "hybrid" in need:
+    if need & set(HYBRIDS):
         need |= {"tracin", "metadata"}
     return need
+
+
+# The grid's hybrid scores: name -> whether TracIn is inverted (metadata never is). hybrid ranks
+# proponents high (the Proposition 1 reading), hybrid_opp opponents (Eq. 1 + Algorithm 1 read literally).
+HYBRIDS = {"hybrid": False, "hybrid_opp": True}
 
 
 def scores_to_compute(methods: list[str]) -> set[str]:
@@ -431,10 +481,27 @@ def reference_checkpoint(cfg: GridConfig, need: set[str]) -> tuple[Path | None, 
     return ref_dir / "best.ckpt", [outcome]
 
 
+def tracin_checkpoint_files(cfg: GridConfig, ckpt: Path) -> list[Path]:
+    """The reference run's checkpoints TracIn reads (``tracin_checkpoints``): final = its last epoch
+    checkpoint, best = ``ckpt`` (best.ckpt, or ``reference_ckpt`` as given), all = every epoch checkpoint.
+
+    final and all look in ``checkpoints/`` beside ``ckpt``; a ``GridError`` when there is none."""
+    from gradcurriculum.training import list_epoch_checkpoints
+
+    if cfg.tracin_checkpoints == "best":
+        return [ckpt]
+    folder = ckpt.parent / "checkpoints"
+    epochs = [p for _, p in list_epoch_checkpoints(folder)]
+    if not epochs:
+        raise GridError(f"key 'tracin_checkpoints': {cfg.tracin_checkpoints!r} needs the reference run's epoch "
+                        f"checkpoints (epoch=EE.ckpt) in {folder}, and there are none; "
+                        "tracin_checkpoints=best scores the given checkpoint itself")
+    return epochs[-1:] if cfg.tracin_checkpoints == "final" else epochs
+
+
 def compute_scores(cfg: GridConfig, need: set[str], ckpt: Path | None) -> dict[str, str]:
     """Score files under ``<out>/scores/``, each computed once (an existing file is checked and reused)."""
     from gradcurriculum.scenario.store import ScenarioStore
-    from gradcurriculum.training import list_epoch_checkpoints
     from gradcurriculum.valuation.hybrid import hybrid
     from gradcurriculum.valuation.loss import score_loss
     from gradcurriculum.valuation.metadata import score_metadata
@@ -453,16 +520,26 @@ def compute_scores(cfg: GridConfig, need: set[str], ckpt: Path | None) -> dict[s
 
     if "metadata" in need and not reuse("metadata"):
         write_scores(score_metadata(store, progress=cfg.progress), files["metadata"])
+    ckpts = tracin_checkpoint_files(cfg, ckpt) if need - {"metadata"} else []
     if "tracin" in need and not reuse("tracin"):
-        ckpts = [ckpt] if cfg.tracin_checkpoints == "best" else \
-            [p for _, p in list_epoch_checkpoints(ckpt.parent / "checkpoints")]
-        write_scores(score_tracin(store, ckpts, engine=cfg.tracin_engine, params=cfg.tracin_params,
-                                  progress=cfg.progress), files["tracin"])
+        # final / best: one checkpoint, eta = 1 (final is the paper's setting); all: TracInCP, eta_t = lr_t
+        table = score_tracin(store, ckpts, engine=cfg.tracin_engine, params=cfg.tracin_params,
+                             weighting="lr" if cfg.tracin_checkpoints == "all" else "uniform", progress=cfg.progress)
+        table.meta["tracin_checkpoints"] = cfg.tracin_checkpoints
+        write_scores(table, files["tracin"])
     if "loss" in need and not reuse("loss"):
-        write_scores(score_loss(store, ckpt, progress=cfg.progress), files["loss"])
-    if "hybrid" in need and not reuse("hybrid"):
-        tables = [load_scores(files["tracin"], store), load_scores(files["metadata"], store)]
-        write_scores(hybrid(tables, names=["tracin", "metadata"]), files["hybrid"])
+        table = score_loss(store, ckpt if cfg.tracin_checkpoints == "all" else ckpts[0], progress=cfg.progress)
+        table.meta["tracin_checkpoints"] = cfg.tracin_checkpoints
+        write_scores(table, files["loss"])
+    for name, invert_tracin in HYBRIDS.items():
+        if name in need and not reuse(name):
+            tables = [load_scores(files["tracin"], store), load_scores(files["metadata"], store)]
+            table = hybrid(tables, names=["tracin", "metadata"], invert=[invert_tracin, False])
+            if invert_tracin:
+                table.meta["direction"] = ("higher = higher mean percentile rank of the inverted TracIn "
+                                           "(opponents high) and metadata (harder high)")
+            table.meta["tracin_checkpoints"] = cfg.tracin_checkpoints
+            write_scores(table, files[name])
     return {k: str(v) for k, v in files.items()}
 
 
@@ -605,6 +682,7 @@ def baselines_or_failure(cfg: GridConfig) -> tuple[pd.DataFrame, str | None]:
 def run_grid(cfg: GridConfig) -> GridResult:
     """Run (or resume, or skip) every method x seed of the grid and write the tidy tables."""
     t0 = time.time()
+    check_known_answer_store(cfg)
     Path(cfg.out).mkdir(parents=True, exist_ok=True)
     check_grid_dir(cfg)
     need = scores_to_compute(cfg.methods)
@@ -626,7 +704,19 @@ def run_grid(cfg: GridConfig) -> GridResult:
     results, curves = collect(cfg.out, cfg.methods, cfg.seeds)
     write_table(results, Path(cfg.out) / "results.parquet")
     write_table(curves, Path(cfg.out) / "curves.parquet")
+
+    # 5. What the report shows that needs the store or the planner, so that the report only renders.
+    report_artifacts(cfg, results)
     return GridResult(Path(cfg.out), outcomes, results, curves, time.time() - t0, baselines, baselines_error)
+
+
+def report_artifacts(cfg: GridConfig, results: pd.DataFrame) -> dict:
+    """``<out>/artifacts/``: the quadrant samples, the closed-loop GIFs and the known-answer detection table
+    (``experiments.artifacts``), so a report needs neither the store nor the checkpoints. An artifact
+    that cannot be made is recorded in ``artifacts/index.json`` and does not stop the grid."""
+    from gradcurriculum.experiments.artifacts import write_artifacts
+
+    return write_artifacts(cfg, results)
 
 
 # --- results -------------------------------------------------------------------------------

@@ -5,11 +5,21 @@
     report/tables/        <name>.md and <name>.tex (booktabs) per table
     report/figures/       <name>.png and <name>.pdf per figure
 
-Everything is a function of the grid directory's files (results.parquet, curves.parquet,
-scores/, grid.yaml, and baselines.parquet + baselines/metrics.json where the grid has them),
-so a report regenerates in seconds without retraining. Baselines (reference planners) appear
-as labelled reference rows and dashed lines, never as methods; older grids without them
-report as before.
+The report only renders. Everything is a function of the grid directory's files
+(results.parquet, curves.parquet, scores/, grid.yaml, baselines.parquet + baselines/metrics.json
+and artifacts/ where the grid has them), so a report regenerates in seconds without retraining,
+and a grid copied to another machine is reported without its store, its checkpoints or the
+simulator: what needs them (the quadrant samples, the closed-loop GIFs, the known-answer detection
+table) was written by the grid (``experiments.artifacts``). A figure or table whose artifact is
+missing (an older grid, a failed step) is listed under "Missing figures and tables" with the
+reason. Baselines (reference planners) appear as labelled reference rows and dashed lines, never
+as methods; older grids without them report as before.
+
+Comparisons: one table per selected metric (``--metrics``, else the grid's ``report_metrics``,
+else planADE) of every pair of methods, uniform listed last so its rows read "method - uniform",
+Holm-corrected across the table. Known-answer grids (a store with a ``corrupted`` column, an
+``oracle`` method) add the detection table, where each curriculum falls between uniform and the
+oracle, and the pre-stated oracle vs uniform test (exact permutation p, uncorrected).
 
 The report directory is a derived output: it is built whole in a temporary directory beside
 the target and published in one rename (``io.temp_dir_beside`` + ``io.publish_dir``), so a
@@ -34,17 +44,20 @@ import numpy as np
 import pandas as pd
 from omegaconf import OmegaConf
 
-from gradcurriculum.experiments import figures
+from gradcurriculum.experiments import artifacts, figures
 from gradcurriculum.experiments.grid import GridError, grid_status
 from gradcurriculum.experiments.tables import (
     REFERENCE_SEPARATOR,
     Table,
     comparisons_table,
     correlation_table,
+    detection_table,
     metrics_table,
+    oracle_test_table,
     per_seed_table,
+    position_table,
 )
-from gradcurriculum.io import publish_dir, temp_dir_beside, write_text_atomic
+from gradcurriculum.io import publish_dir, temp_dir_beside, write_bytes_atomic, write_text_atomic
 
 
 @dataclass
@@ -107,8 +120,12 @@ def _check_report_target(out: Path, grid_dir: Path) -> None:
                         "choose another --out")
 
 
-def build_report(grid_dir: str | Path, out: str | Path) -> Report:
-    """Write tables, figures, report.md and report.html for the grid at ``grid_dir`` into ``out``, whole."""
+def build_report(grid_dir: str | Path, out: str | Path, metrics: list[str] | None = None) -> Report:
+    """Write tables, figures, report.md and report.html for the grid at ``grid_dir`` into ``out``, whole.
+
+    ``metrics``: one all-pairs comparison table per metric (default: the grid's ``report_metrics``
+    key, else planADE).
+    """
     grid_dir, out = Path(grid_dir), Path(out)
     results_path = grid_dir / "results.parquet"
     if not results_path.exists():
@@ -116,7 +133,7 @@ def build_report(grid_dir: str | Path, out: str | Path) -> Report:
     _check_report_target(out, grid_dir)
     tmp = temp_dir_beside(out, overwrite=True)
     try:
-        report = _write_report(grid_dir, tmp)
+        report = _write_report(grid_dir, tmp, metrics)
         publish_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -126,20 +143,52 @@ def build_report(grid_dir: str | Path, out: str | Path) -> Report:
     return report
 
 
-def _write_report(grid_dir: Path, out: Path) -> Report:
-    """The report's files under ``out`` (a fresh directory); figure paths point into it."""
+def comparison_metrics(cfg, results: pd.DataFrame, metrics: list[str] | None, grid_dir: Path) -> list[str]:
+    """The metrics with an all-pairs table: ``metrics`` (--metrics), else the grid's report_metrics, else planADE."""
+    where = "--metrics" if metrics else f"{grid_dir / 'grid.yaml'}: key 'report_metrics'"
+    chosen = list(metrics or cfg.get("report_metrics", None) or ["plan_ade"])
+    present = set(results["metric"])
+    unknown = [m for m in chosen if m not in present]
+    if unknown:
+        raise GridError(f"{where}: {unknown} are not metrics of {grid_dir / 'results.parquet'}; "
+                        f"expected some of {sorted(present)}")
+    return list(dict.fromkeys(chosen))
+
+
+def _uniform_last(results: pd.DataFrame) -> pd.DataFrame:
+    """The grid's order with uniform's rows last: the all-pairs rows against it then read 'method - uniform'."""
+    last = results["method"] == "uniform"
+    return pd.concat([results[~last], results[last]])
+
+
+def _paired_enough(rows: pd.DataFrame) -> bool:
+    return rows["method"].nunique() > 1 and rows.groupby("method")["seed"].nunique().min() >= 2
+
+
+def _write_report(grid_dir: Path, out: Path, metrics: list[str] | None = None) -> Report:
+    """The report's files under ``out`` (a fresh directory); figure paths point into it.
+
+    Reads the grid directory only (tables, scores, grid.yaml, artifacts/): never the store, a
+    checkpoint or the simulator. A figure whose artifact is missing is listed with the reason.
+    """
     results_path = grid_dir / "results.parquet"
     results = pd.read_parquet(results_path)
     if results.empty:
         raise GridError(f"{results_path}: no finished runs to report")
     curves = pd.read_parquet(grid_dir / "curves.parquet")
     cfg = OmegaConf.load(grid_dir / "grid.yaml")
+    chosen = comparison_metrics(cfg, results, metrics, grid_dir)
     report = Report(out)
     fig_dir, table_dir = out / "figures", out / "tables"
+    try:
+        index = artifacts.read_index(grid_dir)
+    except ValueError as e:
+        index = {}
+        report.warnings.append(f"artifacts: {e}")
 
     # Tables.
-    metrics = ["plan_ade", "plan_fde", "plan_ahe", "plan_fhe", "pred_ade", "pred_fde"]
-    main = results[results["metric"].isin(metrics)]
+    metric_names = ["plan_ade", "plan_fde", "plan_ahe", "plan_fhe", "pred_ade", "pred_fde"]
+    main = results[results["metric"].isin(metric_names)]
     baselines, baseline_info = _baselines(grid_dir)
     docs = baseline_info.get("doc")
     table = metrics_table(main, baselines=baselines, baseline_docs=docs)
@@ -155,9 +204,17 @@ def _write_report(grid_dir: Path, out: Path) -> Report:
                      f"{cfg.get('closed_loop_horizon_s', 0)} s, nuPlan-style score 0-100 with a red-light "
                      f"multiplier). " + t.caption)
         report.tables.append(t)
-    if main["method"].nunique() > 1 and main.groupby("method")["seed"].nunique().min() >= 2:
-        vs = "uniform" if "uniform" in set(main["method"]) else None
-        report.tables.append(comparisons_table(main, "plan_ade", vs=vs))
+    ordered = _uniform_last(results)
+    for metric in chosen:  # all pairs, one table per metric (the paper's Table V among them)
+        rows = ordered[ordered["metric"] == metric]
+        if not _paired_enough(rows):
+            report.warnings.append(f"table comparisons_{metric}: needs two methods with at least two seeds each")
+            continue
+        try:
+            report.tables.append(comparisons_table(rows, metric))
+        except ValueError as e:  # e.g. a pair of methods sharing fewer than two seeds
+            report.warnings.append(f"table comparisons_{metric}: {e}")
+    report.tables += _known_answer_tables(results, index, grid_dir, report.warnings)
     scores = _score_tables(grid_dir)
     if len(scores) >= 2:
         from gradcurriculum.valuation.analysis import correlate
@@ -196,19 +253,29 @@ def _write_report(grid_dir: Path, out: Path) -> Report:
             figures.schedule_figure(scores["tracin"].series("score_norm").to_numpy(),
                                     Schedule(cfg.e_warm, cfg.e_ramp, cfg.w_max), epochs=int(curves["epoch"].max())))
     if "tracin" in scores and "metadata" in scores:
-        from gradcurriculum.scenario.store import ScenarioStore
-
-        store = ScenarioStore(cfg.data)
-        picks = figures.pick_quadrant_examples(scores["tracin"].series(), scores["metadata"].series())
-        rows = store.row_of(list(picks.values()))
-        types = store.manifest["scenario_type"].to_numpy()[rows]
-        add("quadrant_examples", "Example scenarios from the four quadrants of the TracIn x metadata plane "
-            "(ego past orange, future vermillion; agents past grey, future blue, dashed).",
-            figures.quadrant_examples([store.sample(r) for r in rows],
-                                      [f"{q}: {sid} ({t})" for (q, sid), t in zip(picks.items(), types, strict=True)]))
-
+        why = artifacts.missing_reason(index, "quadrant_examples", grid_dir)
+        if why is None:
+            try:
+                samples, titles = artifacts.read_quadrant_examples(grid_dir)
+            except (OSError, ValueError, KeyError) as e:  # an unreadable artifact: said, not a crash
+                why = f"{type(e).__name__}: {e}"
+        if why is None:
+            add("quadrant_examples", "Example scenarios from the four quadrants of the TracIn x metadata plane "
+                "(ego past orange, future vermillion; agents past grey, future blue, dashed).",
+                figures.quadrant_examples(samples, titles))
+        else:
+            report.warnings.append(f"figure quadrant_examples: {why}")
+    known = (index or {}).get("known_answer") or {}
+    if known.get("status") == "written" and known.get("detection"):
+        roc = artifacts.artifacts_dir(grid_dir) / (known.get("roc") or "detection/roc.png")
+        if roc.is_file():
+            report.figures.append(("known_answer_roc", "Known answer: ROC curve of each score file for finding the "
+                                   "corrupted training scenarios, in its expected direction (else the better one); "
+                                   "dashed diagonal: chance.", _copy_in(roc, fig_dir, "known_answer_roc")))
+        else:
+            report.warnings.append(f"figure known_answer_roc: {roc} is missing; rerun `gradcurriculum experiment run`")
     if "cls_nr" in set(results["metric"]):
-        report.figures += closed_loop_animations(results, cfg, grid_dir, fig_dir)
+        report.figures += closed_loop_figures(index, grid_dir, fig_dir, report.warnings)
 
     status = grid_status(grid_dir)
     env = environment()
@@ -218,37 +285,61 @@ def _write_report(grid_dir: Path, out: Path) -> Report:
     return report
 
 
-def closed_loop_animations(results: pd.DataFrame, cfg, grid_dir: Path, fig_dir: Path) -> list[tuple[str, str, Path]]:
-    """GIFs of the best and worst closed-loop scenario of the best and worst method (by mean CLS-NR).
+def _known_answer_tables(results: pd.DataFrame, index: dict | None, grid_dir: Path, warns: list[str]) -> list[Table]:
+    """Known-answer grids: the detection table (from the grid's artifact) and where each curriculum falls
+    between uniform and the oracle, with the pre-stated oracle vs uniform test."""
+    tables = []
+    entry = (index or {}).get("known_answer") or {}
+    if entry.get("status") == "written":
+        if entry.get("detection"):
+            detection = pd.read_parquet(artifacts.artifacts_dir(grid_dir) / entry["detection"])
+            tables.append(detection_table(detection, entry.get("corruption"), entry.get("num_corrupted"),
+                                          entry.get("num_train")))
+        else:
+            warns.append(f"table known_answer_detection: {entry.get('why', 'not written')}")
+    elif entry.get("status") == "failed":
+        warns.append(f"table known_answer_detection: failed: {entry.get('why', '')}")
+    rows = results[results["metric"] == "plan_ade"]
+    if {"uniform", "oracle"} <= set(rows["method"]):
+        if rows[rows["method"].isin(["uniform", "oracle"])].groupby("method")["seed"].nunique().min() < 2:
+            warns.append("tables known_answer_*: uniform and oracle need at least two seeds each")
+        else:
+            try:
+                if rows["method"].nunique() > 2:
+                    tables.append(position_table(rows))
+                tables.append(oracle_test_table(rows))
+            except ValueError as e:
+                warns.append(f"tables known_answer_*: {e}")
+    return tables
 
-    Each method's best seed is re-driven on the grid's closed-loop scenarios (non-reactive agents);
-    the rollouts are deterministic, so these are the scenarios behind the table's numbers.
-    """
-    from gradcurriculum.closedloop import animate_rollout
-    from gradcurriculum.closedloop.metrics import scenario_metrics
-    from gradcurriculum.closedloop.planners import resolve_planner
-    from gradcurriculum.closedloop.scenarios import scenarios_from_store
-    from gradcurriculum.closedloop.simulation import run_closed_loop
-    from gradcurriculum.experiments.grid import run_dir_of
 
-    cls = results[results["metric"] == "cls_nr"]
-    means = cls.groupby("method")["value"].mean().sort_values()
-    scenarios = scenarios_from_store(cfg.data, "val", int(cfg.closed_loop_limit) or None)
+def _copy_in(src: Path, fig_dir: Path, name: str) -> Path:
+    """A figure the grid drew (artifacts/), copied into the report as ``<name><suffix>`` (atomically), with
+    its PDF beside it where the grid wrote one."""
+    pdf = src.with_suffix(".pdf")
+    if src.suffix == ".png" and pdf.is_file():
+        write_bytes_atomic(fig_dir / f"{name}.pdf", pdf.read_bytes())
+    return write_bytes_atomic(fig_dir / f"{name}{src.suffix}", src.read_bytes())
+
+
+def closed_loop_figures(index: dict | None, grid_dir: Path, fig_dir: Path,
+                        warns: list[str]) -> list[tuple[str, str, Path]]:
+    """The grid's closed-loop GIFs (``artifacts/closed_loop/``), copied into the report with their captions."""
+    why = artifacts.missing_reason(index, "closed_loop", grid_dir)
+    if why is not None:
+        warns.append(f"closed-loop animations: {why}")
+        return []
     out = []
-    picks = [(means.index[-1], "best method")] + ([(means.index[0], "worst method")] if len(means) > 1 else [])
-    for method, label in picks:
-        rows = cls[cls["method"] == method]
-        seed = int(rows.loc[rows["value"].idxmax(), "seed"])
-        planner = resolve_planner(run_dir_of(grid_dir, method, seed) / "best.ckpt")
-        rollouts = run_closed_loop(scenarios, planner, "nonreactive", float(cfg.closed_loop_horizon_s),
-                                   int(cfg.closed_loop_replan_every))
-        scores = [scenario_metrics(r)["score"] for r in rollouts]
-        for pick, which in ((int(np.argmax(scores)), "best"), (int(np.argmin(scores)), "worst")):
-            name = f"closed_loop_{method}_{which}"
-            gif = animate_rollout(rollouts[pick], fig_dir / f"{name}.gif")
-            out.append((name, f"Closed loop, {label} {method} (seed {seed}): its {which} scenario "
-                        f"{scenarios[pick].scenario_id} ({scenarios[pick].family}), score {100 * scores[pick]:.0f}. "
-                        "Executed path orange, current plan red, expert log dashed; collisions in red.", gif))
+    folder = artifacts.artifacts_dir(grid_dir) / artifacts.CLOSED_LOOP_DIR
+    for g in index["closed_loop"]["gifs"]:
+        src = folder / g["file"]
+        if not src.is_file():
+            warns.append(f"figure {g['name']}: {src} is missing; rerun `gradcurriculum experiment run`")
+            continue
+        gif = _copy_in(src, fig_dir, src.stem)
+        out.append((g["name"], f"Closed loop, {g['label']} {g['method']} (seed {g['seed']}): its {g['which']} "
+                    f"scenario {g['scenario_id']} ({g['family']}), score {100 * g['score']:.0f}. Executed path "
+                    "orange, current plan red, expert log dashed; collisions in red.", gif))
     return out
 
 
@@ -257,14 +348,32 @@ def _inventory_lines(status: pd.DataFrame) -> str:
     return ", ".join(f"{n} {s}" for s, n in counts.items())
 
 
+KNOWN_ANSWER_NOTE = ("The store has planted corruptions (a `corrupted` column, `gradcurriculum data corrupt`); the "
+                     "oracle trains without them. Do the scores find them, and where do the curricula fall between "
+                     "uniform and the oracle?")
+
+
+def _sections(tables: list[Table]) -> tuple[list[Table], list[Table]]:
+    """(the results tables, the known-answer tables), each in report order."""
+    return ([t for t in tables if not t.name.startswith("known_answer")],
+            [t for t in tables if t.name.startswith("known_answer")])
+
+
 def _markdown(report: Report, status, env, config_yaml, grid_dir) -> str:
     parts = [f"# gradcurriculum report: {grid_dir}", "", f"Runs: {_inventory_lines(status)}.", ""]
+    results, known = _sections(report.tables)
     parts += ["## Results", ""]
-    for t in report.tables:
+    for t in results:
         parts += [t.to_markdown(), ""]
+    if known:
+        parts += ["## Known answer", "", KNOWN_ANSWER_NOTE, ""]
+        for t in known:
+            parts += [t.to_markdown(), ""]
     parts += ["## Figures", ""]
     for _name, caption, png in report.figures:
         parts += [f"![{caption}](figures/{png.name})", "", f"*{caption}*", ""]
+    if report.warnings:
+        parts += ["## Missing figures and tables", ""] + [f"- {w}" for w in report.warnings] + [""]
     parts += ["## Run inventory", "", status.to_markdown(index=False), "", "## Configuration", "", "```yaml",
               config_yaml.rstrip(), "```", "", "## Environment", ""]
     parts += [f"- {k}: {v}" for k, v in env.items()]
@@ -307,13 +416,20 @@ document.body.dataset.figuresLoaded=imgs.filter(i=>i.complete&&i.naturalWidth>0)
 def _html(report: Report, status, env, config_yaml, grid_dir) -> str:
     body = [f"<h1>gradcurriculum report</h1><p>Grid <code>{html.escape(str(grid_dir))}</code>: "
             f"{html.escape(_inventory_lines(status))}.</p>", "<h2>Results</h2>"]
-    body += [_table_html(t) for t in report.tables]
+    results, known = _sections(report.tables)
+    body += [_table_html(t) for t in results]
+    if known:
+        body += ["<h2>Known answer</h2>", f"<p>{html.escape(KNOWN_ANSWER_NOTE)}</p>"]
+        body += [_table_html(t) for t in known]
     body.append("<h2>Figures</h2>")
     for name, caption, png in report.figures:
         data = base64.b64encode(png.read_bytes()).decode()
         mime = "image/gif" if png.suffix == ".gif" else "image/png"
         body.append(f'<figure id="figure-{name}"><img class="figure" alt="{html.escape(caption)}" '
                     f'src="data:{mime};base64,{data}"><figcaption>{html.escape(caption)}</figcaption></figure>')
+    if report.warnings:
+        body += ["<h2>Missing figures and tables</h2><ul>"] + [f"<li>{html.escape(w)}</li>" for w in report.warnings]
+        body.append("</ul>")
     body += ["<h2>Run inventory</h2>", status.to_html(index=False, border=0),
              "<h2>Configuration</h2>", f"<pre>{html.escape(config_yaml)}</pre>", "<h2>Environment</h2><ul>"]
     body += [f"<li>{html.escape(k)}: {html.escape(str(v))}</li>" for k, v in env.items()]

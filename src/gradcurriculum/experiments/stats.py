@@ -166,11 +166,16 @@ def holm(comparisons: list[Comparison]) -> list[Comparison]:
 def compare_methods(
     df: pd.DataFrame, metric: str, vs: str | None = None, paired: bool = True
 ) -> tuple[list[MethodSummary], list[Comparison], list[str]]:
-    """Summaries, pairwise comparisons (all pairs, or each method against ``vs``) and warnings."""
+    """Summaries, pairwise comparisons (all pairs, or each method against ``vs``) and warnings.
+
+    Methods keep their order of first appearance in ``df``; Holm corrects across the returned comparisons.
+    """
     summaries = summarise(df, metric)
     by_method = {s.method: s.values for s in summaries}
     if vs is not None and vs not in by_method:
         raise ValueError(f"--vs {vs!r} is not a method of the table; methods: {sorted(by_method)}")
+    # All pairs: each method minus every method listed after it (list a baseline last and every row
+    # against it reads "method - baseline", as with ``vs``).
     pairs = ([(m, vs) for m in by_method if m != vs] if vs is not None
              else list(itertools.combinations(by_method, 2)))
     compare = compare_paired if paired else compare_welch

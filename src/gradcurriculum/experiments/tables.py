@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from gradcurriculum.experiments.stats import compare_methods, summarise
+from gradcurriculum.experiments.stats import Comparison, compare_methods, compare_paired, summarise
 from gradcurriculum.io import write_text_atomic
 
 METRIC_LABELS = {
@@ -157,6 +157,7 @@ def per_seed_table(results: pd.DataFrame, metric: str = "plan_ade") -> Table:
 
 
 def comparisons_table(results: pd.DataFrame, metric: str = "plan_ade", vs: str | None = None) -> Table:
+    """Paired tests of every pair of methods (each minus those listed after it), or of each against ``vs``."""
     _, comparisons, warns = compare_methods(results, metric, vs=vs)
     frame = pd.DataFrame([{
         "a - b": f"{c.a} - {c.b}", "n": str(c.n), "mean diff": f"{c.mean_diff:+.3f}",
@@ -164,7 +165,10 @@ def comparisons_table(results: pd.DataFrame, metric: str = "plan_ade", vs: str |
         "d_z": "undef." if np.isnan(c.d_z) else f"{c.d_z:+.2f}", "p (perm.)": f"{c.p_permutation:.3g}",
         "p (Wilcoxon)": "-" if c.p_wilcoxon is None else f"{c.p_wilcoxon:.3g}", "p (Holm)": f"{c.p_holm:.3g}",
     } for c in comparisons]).set_index("a - b") if comparisons else pd.DataFrame()
-    caption = (f"Paired comparisons on {METRIC_LABELS.get(metric, metric)} by seed: paired t-test with 95% t CI of "
+    which = (f"each method against {vs}" if vs is not None else
+             "all pairs of methods, each row the earlier-listed method minus the later")
+    caption = (f"Paired comparisons on {METRIC_LABELS.get(metric, metric)} by seed ({which}): paired t-test with "
+               "95% t CI of "
                "the mean difference; d_z = mean(diff) / sd(diff) with ddof = 1; exact sign-flip permutation and "
                "exact Wilcoxon signed-rank p; Holm correction across the rows of this table."
                + (" Warning: " + "; ".join(warns) + "." if warns else ""))
@@ -182,3 +186,86 @@ def correlation_table(pairs: pd.DataFrame) -> Table:
     n = int(pairs["n"].iloc[0]) if "n" in pairs and len(pairs) else 0
     return Table("score_correlations", f"Spearman rank correlation between scores over the {n} training scenarios "
                  "(p-values in parentheses; exact permutation p for small n).", frame)
+
+
+def _diff_cell(c: Comparison) -> str:
+    return f"{c.mean_diff:+.3f} [{c.ci_low:+.3f}, {c.ci_high:+.3f}]"
+
+
+def position_table(results: pd.DataFrame, metric: str = "plan_ade", low: str = "uniform",
+                   high: str = "oracle") -> Table:
+    """Where each method falls between ``low`` (uniform) and ``high`` (the oracle) on ``metric``.
+
+    Per method: the mean paired difference to each end with its 95% t CI, and the share of the
+    oracle's gain it reaches, (mean_low - mean_m) / (mean_low - mean_high) (a ratio of means: no CI).
+    """
+    by = {s.method: s for s in summarise(results, metric)}
+    for end in (low, high):
+        if end not in by:
+            raise ValueError(f"position table: method {end!r} has no {metric!r} rows; methods: {sorted(by)}")
+    gain = by[low].mean - by[high].mean
+    label = METRIC_LABELS.get(metric, metric)
+    rows = {}
+    for m, s in by.items():
+        if m in (low, high):
+            continue
+        to_low = compare_paired(s.values, by[low].values, m, low, metric)
+        to_high = compare_paired(s.values, by[high].values, m, high, metric)
+        rows[m] = {"n": str(to_low.n), f"mean {label}": f"{s.mean:.3f}", f"- {low} [95% CI]": _diff_cell(to_low),
+                   f"- {high} [95% CI]": _diff_cell(to_high),
+                   "share of oracle gain": f"{(by[low].mean - s.mean) / gain:+.2f}" if gain else "undef."}
+    caption = (f"Where each curriculum falls between {low} and the {high} on {label}: mean paired difference by "
+               f"seed to each, with the 95% t CI; share of oracle gain = ({low} - method) / ({low} - {high}) of the "
+               f"means (0 = no better than {low}, 1 = as good as the {high}; undefined when they tie). "
+               f"{high} - {low} = {gain * -1:+.3f}; lower is better.")
+    return Table(f"known_answer_position_{metric}", caption, pd.DataFrame.from_dict(rows, orient="index"))
+
+
+def oracle_test_table(results: pd.DataFrame, metric: str = "plan_ade", low: str = "uniform",
+                      high: str = "oracle") -> Table:
+    """The one comparison stated in advance: ``high`` - ``low`` with its exact sign-flip permutation p, uncorrected."""
+    by = {s.method: s.values for s in summarise(results, metric)}
+    c = compare_paired(by[high], by[low], high, low, metric)
+    frame = pd.DataFrame([{"n": str(c.n), "mean diff": f"{c.mean_diff:+.3f}",
+                           "95% CI": f"[{c.ci_low:+.3f}, {c.ci_high:+.3f}]",
+                           "p (exact perm.)": f"{c.p_permutation:.3g}", "floor": f"{2.0 / 2 ** c.n:.3g}"}],
+                         index=[f"{high} - {low}"])
+    caption = (f"The pre-stated comparison of the known-answer grid on {METRIC_LABELS.get(metric, metric)}: {high} "
+               f"- {low} by seed, two-sided exact sign-flip permutation p over all 2^n sign patterns, not corrected "
+               f"for multiplicity (it is the only test stated in advance); the floor 2 / 2^n is the smallest p "
+               f"reachable at this n; 95% t CI of the mean difference.")
+    return Table(f"known_answer_oracle_{metric}", caption, frame)
+
+
+DETECTION_COLUMNS = {  # valuation.detect.detection_table column -> header (numbers shown to 3 decimals)
+    "expected": "expected", "auc_expected": "AUC (expected)", "precision_expected": "P@k (expected)",
+    "auc_high": "AUC high", "precision_high": "P@k high", "auc_low": "AUC low", "precision_low": "P@k low",
+    "p_value": "p (MWU)", "n": "n", "k": "k",
+}
+
+
+def detection_table(detection: pd.DataFrame, corruption: dict | None = None, num_corrupted: int | None = None,
+                    num_train: int | None = None) -> Table:
+    """A grid's known-answer detection table (``valuation.detect.detection_table``'s rows, as the grid wrote
+    them): one row per score file and the analytic random reference row."""
+    def cell(v):
+        if v is None or (isinstance(v, float) and np.isnan(v)):
+            return ""
+        return f"{v:.3g}" if isinstance(v, float) and abs(v) < 1e-3 else f"{v:.3f}" if isinstance(v, float) else str(v)
+
+    rows = {}
+    for r in detection.to_dict("records"):
+        what = " ".join(str(r[c]) for c in ("method", "variant", "loss") if isinstance(r.get(c), str))
+        rows[str(r.get("score", len(rows)))] = {"method": what} | {
+            head: cell(r[c]) for c, head in DETECTION_COLUMNS.items() if c in r}
+    count = f"{num_corrupted} of {num_train} training scenarios corrupted" if num_corrupted is not None else ""
+    what = ", ".join(f"{k} = {v}" for k, v in (corruption or {}).items())
+    caption = ("Known answer: how well each score file finds the corrupted training scenarios, computed by the grid "
+               "against the store's corrupted column" + (f" ({'; '.join(x for x in (count, what) if x)})"
+                                                         if count or what else "")
+               + ". ROC AUC (the chance a corrupted scenario is flagged above a clean one) and precision at k "
+               "(k = the number corrupted), in both directions (high: a high score flags corruption; low: a low "
+               "one); 'expected' is the direction the score should flag in (TracIn dot/cosine: low, opponents; "
+               "self-influence and loss: high; metadata: none, the better one shown); p: two-sided Mann-Whitney "
+               "test; 'random' is the analytic chance row.")
+    return Table("known_answer_detection", caption, pd.DataFrame.from_dict(rows, orient="index"))

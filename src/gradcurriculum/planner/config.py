@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
 
 PREDICTION_ANCHORS = ("position", "constant_velocity")
+SPEED_FLOORS = ("clamp", "straight_through")  # planning_head.unicycle_rollout: how the floor at 0 m/s differentiates
 
 
 @dataclass
@@ -45,6 +46,8 @@ class PlannerConfig:
     prediction_output_scale: float = 1.0  # metres per unit of the Gaussian head's mean offsets (1 = raw, paper)
     prediction_anchor: str = "position"  # position: modes regress offsets from the present position |
     #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t)
+    speed_floor: str = "clamp"  # SPEED_FLOORS: clamp (paper: no gradient below 0 m/s) |
+    #   straight_through (the same plans; the gradient passes the floor, so a plan stuck at standstill has one)
 
     def __post_init__(self):
         if self.d_model % self.heads:
@@ -58,6 +61,8 @@ class PlannerConfig:
             raise ValueError("curvature_output_scale, accel_output_scale and prediction_output_scale must be > 0")
         if self.prediction_anchor not in PREDICTION_ANCHORS:
             raise ValueError(f"prediction_anchor must be one of {PREDICTION_ANCHORS}, got {self.prediction_anchor!r}")
+        if self.speed_floor not in SPEED_FLOORS:
+            raise ValueError(f"speed_floor must be one of {SPEED_FLOORS}, got {self.speed_floor!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
 

@@ -19,6 +19,12 @@ from gradcurriculum.scenario.contract import DT_S, POLYLINE_CHANNELS, ROUTE_LANE
 
 MAX_ACCEL_MPS2 = 5.0  # [m/s^2] |acceleration| limit
 MAX_CURVATURE_PER_M = 0.5  # [1/m] |curvature| limit
+# How the speed floor at 0 differentiates (PlannerConfig.speed_floor, config.SPEED_FLOORS); both give the same plan.
+#   clamp: the paper's max(0, v); no gradient where v < 0, so a plan stuck at standstill passes none
+#     (on the demo store 9-11 % of the training scenarios: benchmarks/known_answer_detection.py).
+#   straight_through: the same value, with the gradient of v everywhere (v + (max(0, v) - v).detach()).
+#     Measured there, it does not rescue TracIn's detection of swapped futures (dot on the planning loss
+#     0.54 -> 0.50 AUC; self-influence 0.64 -> 0.70), so the paper's clamp stays the default.
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -27,21 +33,25 @@ def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
 
 
 def unicycle_rollout(
-    controls: torch.Tensor, state: torch.Tensor, dt: float = DT_S
+    controls: torch.Tensor, state: torch.Tensor, dt: float = DT_S, speed_floor: str = "clamp"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Integrate controls (B, T, 2) = (acceleration [m/s^2], curvature [1/m]) from state (B, 4).
 
     state = present x [m], y [m], yaw [rad], speed [m/s]. Semi-implicit Euler, as the release:
     speed_t = max(0, v0 + sum_{s<=t} a_s dt), yaw_t = yaw0 + sum kappa_s v_s dt, then positions
     from speed_t and yaw_t. Returns the plan (B, T, 3) x, y [m], yaw [rad] wrapped to [-pi, pi),
-    and the clipped controls (B, T, 2).
+    and the clipped controls (B, T, 2). ``speed_floor`` (``config.SPEED_FLOORS``) changes only the gradient.
     """
     # Integrate in at least float32: a cumulative sum in bf16 / fp16 drifts by metres over 8 s.
     dtype = torch.promote_types(controls.dtype, torch.float32)
     controls, state = controls.to(dtype), state.to(dtype)
     accel = controls[..., 0].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B, T)
     curvature = controls[..., 1].clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)  # (B, T)
-    speed = (state[:, 3:4] + torch.cumsum(accel * dt, dim=-1)).clamp(min=0.0)  # (B, T) [m/s]
+    speed = state[:, 3:4] + torch.cumsum(accel * dt, dim=-1)  # (B, T) [m/s], before the floor
+    if speed_floor == "straight_through":  # detach drops the tangent too, so jvp sees the same derivative
+        speed = speed + (speed.clamp(min=0.0) - speed).detach()
+    else:
+        speed = speed.clamp(min=0.0)
     yaw = state[:, 2:3] + torch.cumsum(curvature * speed * dt, dim=-1)  # (B, T) [rad], unwrapped
     x = state[:, 0:1] + torch.cumsum(speed * torch.cos(yaw) * dt, dim=-1)  # (B, T)
     y = state[:, 1:2] + torch.cumsum(speed * torch.sin(yaw) * dt, dim=-1)  # (B, T)
@@ -76,6 +86,7 @@ class PlanningHead(nn.Module):
         scale = (cfg.accel_output_scale, cfg.curvature_output_scale)
         self.register_buffer("output_scale", torch.tensor(scale), persistent=False)
         self.scaled = scale != (1.0, 1.0)
+        self.speed_floor = cfg.speed_floor
 
     def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                 ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -91,4 +102,4 @@ class PlanningHead(nn.Module):
         controls = self.controls(pooled).view(-1, self.horizon, 2)  # (B, T, 2)
         if self.scaled:
             controls = controls * self.output_scale.to(controls.dtype)
-        return unicycle_rollout(controls, ego_state)
+        return unicycle_rollout(controls, ego_state, speed_floor=self.speed_floor)

@@ -2,7 +2,8 @@
 column (extra ones included) is kept, and the result is published atomically (``store.write_rows_of``).
 
 A derived store gets its own content hash (the hash covers ids, splits and field bytes), so
-scores and grids computed on the source are never silently reused on it.
+scores and grids computed on the source are never silently reused on it. A corrupted store's
+``corrupted`` column and schema block (``scenario/corrupt.py``) are kept, its counts recounted.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import numpy as np
 import pandas as pd
 
 from gradcurriculum.scenario.contract import MANIFEST_COLUMNS, SPLITS
+from gradcurriculum.scenario.corrupt import carried_corruption
 from gradcurriculum.scenario.splits import SplitError, SplitSpec
-from gradcurriculum.scenario.store import ScenarioStore, StoreError, write_rows_of
+from gradcurriculum.scenario.store import CORRUPTED_COLUMN, ScenarioStore, StoreError, write_rows_of
 
 MERGED_FROM = "merged_from"  # manifest column of a merged store: the input store of each row
 
@@ -31,7 +33,7 @@ def split_store(src: str | Path, out: str | Path, spec: SplitSpec, overwrite: bo
                "split": {"val_fraction": spec.val_fraction, "by": spec.by, "seed": spec.seed}}
     try:
         return write_rows_of(out, [(store, store.rows())], store.manifest.copy(), overwrite, split=spec,
-                             extra_schema={"derived": derived})
+                             extra_schema={"derived": derived, **carried_corruption([store])})
     except SplitError as e:
         raise StoreError(f"{store.root}: {e}") from e
 
@@ -54,9 +56,12 @@ def merge_stores(srcs: Sequence[str | Path], out: str | Path, overwrite: bool = 
                 raise StoreError(f"scenario_id {sid!r} is in both {first_of[sid]} and {store.root}; ids must be unique")
             first_of[sid] = store.root
     frames = []
+    corrupted = any(CORRUPTED_COLUMN in s.manifest.columns for s in stores)
     for store in stores:
         m = store.manifest.copy()
         m[MERGED_FROM] = str(store.root)
+        if corrupted and CORRUPTED_COLUMN not in m.columns:  # a store never corrupted has no corrupted rows
+            m[CORRUPTED_COLUMN] = False
         frames.append(m)
     extra = [c for c in dict.fromkeys(c for m in frames for c in m.columns) if c not in MANIFEST_COLUMNS]
     for col in extra:
@@ -68,7 +73,7 @@ def merge_stores(srcs: Sequence[str | Path], out: str | Path, overwrite: bool = 
     manifest = pd.concat(frames, ignore_index=True)
     derived = {"op": "merge", "sources": [_source(s) for s in stores]}
     return write_rows_of(out, [(s, s.rows()) for s in stores], manifest, overwrite,
-                         extra_schema={"derived": derived})
+                         extra_schema={"derived": derived, **carried_corruption(stores)})
 
 
 def filter_rows(store: ScenarioStore, types: Sequence[str] | None = None, split: str | None = None,
@@ -103,4 +108,4 @@ def filter_store(src: str | Path, out: str | Path, types: Sequence[str] | None =
     derived = {"op": "filter", "sources": [_source(store)],
                "filter": {"types": list(types) if types else None, "split": split, "limit": limit}}
     return write_rows_of(out, [(store, rows)], store.manifest.iloc[rows].copy(), overwrite,
-                         extra_schema={"derived": derived})
+                         extra_schema={"derived": derived, **carried_corruption([store])})

@@ -36,6 +36,10 @@ from gradcurriculum.scenario.splits import SplitSpec, assign_splits
 FORMAT_NAME = "gradcurriculum-scenario-store"
 FORMAT_VERSION = 1
 _HEADER_BYTES = 128  # fixed .npy header size, so rows can be appended before the count is known
+# A store made by ``data corrupt`` (scenario/corrupt.py): its bool manifest column and its schema block,
+# which every derived store keeps; the block's ``corrupted_by_split`` is recounted on each write.
+CORRUPTED_COLUMN = "corrupted"
+CORRUPTION_KEY = "corruption"
 
 
 class StoreError(ValueError):
@@ -62,11 +66,13 @@ class StoreWriter:
     replaces an existing store only once the new one is complete.
     """
 
-    def __init__(self, out_dir: str | Path, overwrite: bool = False, split: SplitSpec | None = None):
+    def __init__(self, out_dir: str | Path, overwrite: bool = False, split: SplitSpec | None = None,
+                 extra_schema: dict | None = None):
         """``split``, when given, reassigns every row's split at ``close()`` (``scenario.splits``),
-        by group, so the rows' own ``split`` values are ignored."""
+        by group, so the rows' own ``split`` values are ignored. ``extra_schema`` goes into schema.json."""
         self.out_dir = Path(out_dir)
         self.split = split
+        self.extra_schema = extra_schema
         self._tmp = temp_dir_beside(self.out_dir, overwrite)
         self._files = {f.name: open(self._tmp / f"{f.name}.npy", "wb") for f in FIELDS}
         for fh in self._files.values():
@@ -102,7 +108,8 @@ class StoreWriter:
                 fh.close()
             columns = list(dict.fromkeys([*MANIFEST_COLUMNS, *self._extra_cols()]))
             manifest = pd.DataFrame(self._rows, columns=columns)
-            return _finish_store(self._tmp, self.out_dir, manifest, self.split, extra_schema)
+            return _finish_store(self._tmp, self.out_dir, manifest, self.split,
+                                 {**(self.extra_schema or {}), **(extra_schema or {})})
         except BaseException:
             self.abort()
             raise
@@ -134,6 +141,12 @@ def _finish_store(tmp: Path, out_dir: Path, manifest: pd.DataFrame, split: Split
     for col, dtype in MANIFEST_COLUMNS.items():
         manifest[col] = manifest[col].astype(dtype)
     manifest.to_parquet(tmp / "manifest.parquet", index=False)
+    corruption = (extra_schema or {}).get(CORRUPTION_KEY)
+    if isinstance(corruption, dict) and CORRUPTED_COLUMN in manifest.columns:  # this store's rows, not its source's
+        hit = manifest[CORRUPTED_COLUMN].fillna(False).to_numpy(dtype=bool)
+        by_split = manifest["split"][hit].value_counts().sort_index()
+        extra_schema = {**extra_schema, CORRUPTION_KEY: {**corruption, "corrupted_by_split":
+                                                         {str(k): int(v) for k, v in by_split.items()}}}
     schema = {
         "format": FORMAT_NAME,
         "format_version": FORMAT_VERSION,
@@ -156,11 +169,14 @@ def write_rows_of(
     split: SplitSpec | None = None,
     extra_schema: dict | None = None,
     chunk_rows: int = 256,
+    replace: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Path:
     """A new store of the given rows of open stores, concatenated in order; field bytes are copied as is.
 
     ``manifest`` holds one row per copied row, in the same order (split, merge and filter
-    build it from the sources' manifests, so extra columns survive). Published atomically.
+    build it from the sources' manifests, so extra columns survive). ``replace`` maps a field
+    to (output rows, their new values (len(rows), *shape)) written instead of the copied bytes
+    (``data corrupt``). Published atomically.
     """
     out_dir = Path(out_dir)
     n = sum(len(rows) for _, rows in parts)
@@ -172,12 +188,20 @@ def write_rows_of(
     tmp = temp_dir_beside(out_dir, overwrite)
     try:
         for f in FIELDS:
+            at, values = (replace or {}).get(f.name, (np.zeros(0, np.int64), None))
+            at = np.asarray(at, dtype=np.int64)
             with open(tmp / f"{f.name}.npy", "wb") as fh:
                 fh.write(_npy_header(f.dtype, (n, *f.shape)))
+                start = 0  # output row of the chunk's first row
                 for store, rows in parts:
                     rows = np.asarray(rows, dtype=np.int64)
                     for i in range(0, len(rows), chunk_rows):
-                        fh.write(np.ascontiguousarray(store.arrays[f.name][rows[i : i + chunk_rows]]).tobytes())
+                        chunk = store.arrays[f.name][rows[i : i + chunk_rows]]  # a copy (fancy index)
+                        hit = (at >= start) & (at < start + len(chunk))
+                        if hit.any():
+                            chunk[at[hit] - start] = values[hit]
+                        fh.write(np.ascontiguousarray(chunk, dtype=f.dtype).tobytes())
+                        start += len(chunk)
         return _finish_store(tmp, out_dir, manifest.reset_index(drop=True), split, extra_schema)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

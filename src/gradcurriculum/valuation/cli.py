@@ -76,7 +76,15 @@ def tracin(
     data: Path = DATA,
     ckpt: list[Path] = typer.Option(..., "--ckpt", help="Checkpoint(s); several = TracInCP, weighted by stored lr."),
     out: Path = OUT,
-    engine: str = typer.Option("jvp", help="jvp (batched forward-mode, default) | vmap | loop (reference)."),
+    variant: str = typer.Option(
+        "dot", help="dot (the paper: g_i . g_val) | cosine (g_i . g_val / (|g_i| |g_val|), higher = proponent) | "
+                    "self (|g_i|^2, self-influence: higher = more suspicious; never looks at g_val)."),
+    loss: str = typer.Option(
+        "total", help="Objective differentiated for g_i and g_val: total (training loss) | planning "
+                      "(plan trajectory + final) | prediction (every level's NLL + CE)."),
+    engine: str = typer.Option(
+        "auto", help="auto (jvp for dot, vmap for cosine/self) | jvp (batched forward-mode; dot only) | "
+                     "vmap (per-example gradients) | loop (reference)."),
     params: str = typer.Option("all", help="all | head (planning head only: a cheap approximation)."),
     val_filter: str = typer.Option(
         None, "--val-filter", help="pandas query on the manifest, e.g. \"scenario_type == 'cut_in'\"."),
@@ -88,12 +96,15 @@ def tracin(
     progress: bool = PROGRESS,
     csv: bool = CSV,
 ) -> None:
-    """TracIn(CP) scores +g_i . g_val (positive = proponent)."""
+    """TracIn(CP) scores: +g_i . g_val (positive = proponent), its cosine, or self-influence |g_i|^2."""
     from gradcurriculum.valuation.tracin import parse_shard, score_tracin
 
     shard_t = _run(parse_shard, shard)
     table = _run(score_tracin, data, ckpt, engine=engine, params=params, val_filter=val_filter, limit=limit,
-                 shard=shard_t, weighting=weighting, batch_size=batch_size, constant=constant, progress=progress)
+                 shard=shard_t, weighting=weighting, batch_size=batch_size, constant=constant, progress=progress,
+                 variant=variant, loss=loss)
+    if engine == "auto" and table.meta["engine"] != "jvp":
+        typer.echo(f"variant {variant}: per-scenario gradient norms on the {table.meta['engine']} engine", err=True)
     _write(table, out, csv)
 
 
@@ -223,3 +234,19 @@ def correlate(
     res = _run(run_correlate, tables, out)
     typer.echo(res["pairs"].to_string(index=False))
     typer.echo(json.dumps(res["files"], indent=2))
+
+
+@app.command("detect")
+def detect(
+    scores: list[Path] = typer.Argument(..., help="Score files of the store's training split."),
+    data: Path = typer.Option(..., "--data", help="Scenario store with a bool 'corrupted' manifest column "
+                              "(`gradcurriculum data corrupt`)."),
+    out: Path = typer.Option(None, "--out", help="Directory for detection.{md,csv} and roc.{png,pdf}."),
+) -> None:
+    """ROC AUC and precision at k of finding the corrupted training scenarios, both directions; random reference."""
+    from gradcurriculum.valuation.detect import score_detection
+
+    res = _run(score_detection, data, scores, out)
+    typer.echo(res["markdown"], nl=False)
+    if res["files"]:
+        typer.echo(json.dumps(res["files"], indent=2))

@@ -20,6 +20,9 @@ Engines (``ENGINES``), all returning the same numbers (float64 (B,)):
   vmap cannot batch the fused LSTM kernel, so the model's ``nn.LSTM``s run as explicit cell
   math while it scores (``explicit_lstms``).
 - ``loop`` one reverse pass per example: the reference the others are tested against.
+
+``all_dots_and_norms`` also gives each example's squared gradient norm |g_i|^2 (TracIn's
+``cosine`` and ``self`` variants); only the engines that form g_i can (``NORM_ENGINES``: vmap, loop).
 """
 
 from __future__ import annotations
@@ -116,14 +119,19 @@ def jvp_dots(obj: Objective, tangent: Params, batch: Batch) -> torch.Tensor:
     return torch.zeros(losses.shape, dtype=torch.float64) if d is None else d.double()  # None: no dependence
 
 
-def vmap_dots(obj: Objective, tangent: Params, batch: Batch, chunk_size: int | None = None) -> torch.Tensor:
-    """(B,) g_i . tangent from per-example gradients (vmap over grad)."""
+def vmap_grads(obj: Objective, batch: Batch, chunk_size: int | None = None) -> Params:
+    """Per-example gradients by ``vmap(grad)``: each parameter's entry is (B, *shape)."""
 
     def one(p: Params, example: Batch) -> torch.Tensor:
         return obj.losses(p, {k: v.unsqueeze(0) for k, v in example.items()}).squeeze(0)
 
     with explicit_lstms(obj.module):
-        grads = vmap(grad(one), in_dims=(None, 0), chunk_size=chunk_size)(obj.params, batch)  # each (B, *shape)
+        return vmap(grad(one), in_dims=(None, 0), chunk_size=chunk_size)(obj.params, batch)
+
+
+def vmap_dots(obj: Objective, tangent: Params, batch: Batch, chunk_size: int | None = None) -> torch.Tensor:
+    """(B,) g_i . tangent from per-example gradients (vmap over grad)."""
+    grads = vmap_grads(obj, batch, chunk_size)  # each (B, *shape)
     return sum((g.flatten(1).double() * tangent[k].flatten().double()).sum(1) for k, g in grads.items())
 
 
@@ -179,6 +187,13 @@ def explicit_lstms(module: nn.Module | None):
             del m.forward
 
 
+def _example_grad(obj: Objective, leaves: Params, example: Batch) -> Params:
+    """One reverse pass; a parameter the loss does not reach (e.g. the prediction heads under a
+    planning-only loss) gets an exact zero gradient, as ``torch.func.grad`` gives it."""
+    g = torch.autograd.grad(obj.losses(leaves, example).sum(), list(leaves.values()), allow_unused=True)
+    return {k: torch.zeros_like(v) if x is None else x for (k, v), x in zip(leaves.items(), g, strict=True)}
+
+
 def loop_dots(obj: Objective, tangent: Params, batch: Batch) -> torch.Tensor:
     """(B,) g_i . tangent by one reverse pass per example (the reference engine).
 
@@ -189,9 +204,50 @@ def loop_dots(obj: Objective, tangent: Params, batch: Batch) -> torch.Tensor:
     out = []
     for i in range(batch_size(batch)):
         example = {k: v[i : i + 1] for k, v in batch.items()}
-        g = torch.autograd.grad(obj.losses(leaves, example).sum(), list(leaves.values()))
-        out.append(dot(dict(zip(leaves, g, strict=True)), tangent))
+        out.append(dot(_example_grad(obj, leaves, example), tangent))
     return torch.stack(out)
+
+
+def vmap_stats(obj: Objective, tangent: Params | None, batch: Batch) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """(g_i . tangent or None when ``tangent`` is None, |g_i|^2), each (B,) float64, from one vmap(grad)."""
+    grads = vmap_grads(obj, batch)  # each (B, *shape)
+    flat = {k: g.flatten(1).double() for k, g in grads.items()}  # each (B, numel)
+    sq = sum(g.square().sum(1) for g in flat.values())
+    dots = None if tangent is None else sum((g * tangent[k].flatten().double()).sum(1) for k, g in flat.items())
+    return dots, sq
+
+
+def loop_stats(obj: Objective, tangent: Params | None, batch: Batch) -> tuple[torch.Tensor | None, torch.Tensor]:
+    """As ``vmap_stats`` by one reverse pass per example (the reference)."""
+    leaves = {k: v.detach().clone().requires_grad_() for k, v in obj.params.items()}
+    dots, sq = [], []
+    for i in range(batch_size(batch)):
+        example = {k: v[i : i + 1] for k, v in batch.items()}
+        g = _example_grad(obj, leaves, example)
+        sq.append(dot(g, g))
+        if tangent is not None:
+            dots.append(dot(g, tangent))
+    return (torch.stack(dots) if tangent is not None else None), torch.stack(sq)
+
+
+# Engines that also give per-example squared gradient norms (jvp cannot: one directional
+# derivative per pass says nothing about |g_i|).
+NORM_ENGINES: dict[str, Callable] = {"vmap": vmap_stats, "loop": loop_stats}
+
+
+def all_dots_and_norms(obj: Objective, tangent: Params | None, batches: Iterator[Batch],
+                       engine: str = "vmap") -> tuple[np.ndarray | None, np.ndarray]:
+    """(g_i . tangent or None, |g_i|^2) for every example of every batch, float64; ``engine`` in NORM_ENGINES."""
+    if engine not in NORM_ENGINES:
+        raise KeyError(f"engine {engine!r} cannot give per-example gradient norms; use one of {sorted(NORM_ENGINES)}")
+    dots, sq = [], []
+    for b in batches:
+        d, s = NORM_ENGINES[engine](obj, tangent, b)
+        sq.append(s.detach().cpu().numpy())
+        if d is not None:
+            dots.append(d.detach().cpu().numpy())
+    sq_all = np.concatenate(sq) if sq else np.zeros(0)
+    return (None if tangent is None else (np.concatenate(dots) if dots else np.zeros(0))), sq_all
 
 
 ENGINES: dict[str, Callable[[Objective, Params, Batch], torch.Tensor]] = {

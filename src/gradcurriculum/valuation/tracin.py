@@ -3,12 +3,29 @@
     score(z_i) = sum over checkpoints t of  w_t * grad l(z_i; theta_t) . g_val(theta_t)
     g_val(theta) = mean over the validation scenarios v of grad l(v; theta)
 
-``l`` is the planner's full training loss of one scenario (``per_scenario_loss(...).total``),
+``l`` is the planner's full training loss of one scenario (``per_scenario_loss(...).total``,
+``loss="total"``, the default), or one part of it (``LOSSES``: ``planning`` = plan trajectory +
+final step, ``prediction`` = every level's NLL + CE), the same objective for g_i and g_val; it is
 computed in eval mode (dropout off) under ``forward_ad_safe()``, so scores are deterministic.
 ``w_t`` is the learning rate stored in checkpoint t (``weighting="lr"``, the default; 1 when
 a checkpoint records none) or 1 (``weighting="uniform"``). Positive = proponent: a gradient
 step on z_i lowers the validation loss. ``g_val`` is one reverse pass per validation batch;
 the per-scenario dot products come from one of the engines of ``engines.py`` (``jvp`` default).
+
+Variants (``VARIANTS``; label suffix ``-cosine`` / ``-self``, and ``-planning`` / ``-prediction``):
+
+- ``dot`` (the paper, default): ``sum_t w_t g_i . g_val``, as above.
+- ``cosine``: ``sum_t w_t (g_i . g_val) / (|g_i| |g_val|)`` (RelatIF-style normalisation: a
+  scenario with a large gradient no longer wins by its norm alone); 0 where either norm is 0.
+  Higher = proponent.
+- ``self``: ``sum_t w_t |g_i|^2``, self-influence, the classic mislabel detector. It never looks
+  at g_val (nor at the validation split, which is not read): higher = more self-influential,
+  i.e. more suspicious, not more useful to the validation set.
+
+``cosine`` and ``self`` need every |g_i|, which one jvp pass cannot give, so they run on the
+``vmap`` (per-example gradients, a batch at a time) or ``loop`` engine; ``engine="auto"`` (the
+default) picks jvp for ``dot`` and vmap for the others, and an explicit ``jvp`` is refused for them.
+Their tables also carry ``grad_norm`` (|g_i|, per checkpoint ``grad_norm_ckpt{k}`` when several).
 
 ``params="head"`` differentiates the planning head's parameters only (``planning_head.*``):
 a cheap approximation (only the planning loss reaches them), labelled ``tracin-head``.
@@ -29,27 +46,81 @@ from tqdm.auto import tqdm
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.store import ScenarioStore
 from gradcurriculum.valuation.checkpoints import LoadedCheckpoint, load_checkpoint
-from gradcurriculum.valuation.engines import Batch, Objective, all_dots, get_engine, mean_gradient, module_objective
+from gradcurriculum.valuation.engines import (
+    NORM_ENGINES,
+    Batch,
+    Objective,
+    all_dots,
+    all_dots_and_norms,
+    get_engine,
+    mean_gradient,
+    module_objective,
+)
 from gradcurriculum.valuation.scores import ScoreError, ScoreTable, make_table, min_max
 
 # Parameter subsets a user may pick -> planner.model.SCOPES names.
 PARAM_SUBSETS = {"all": "all", "head": "planning_head"}
 DIRECTION = "higher = proponent (+g_i . g_val > 0: a gradient step on the scenario lowers the validation loss)"
+DIRECTIONS = {
+    "dot": DIRECTION,
+    "cosine": "higher = proponent (cosine of g_i and g_val > 0: a gradient step on the scenario lowers the "
+              "validation loss; the gradient norms are divided out)",
+    "self": "higher = more self-influential (|g_i|^2; never looks at g_val): more suspicious, e.g. mislabelled",
+}
+VARIANTS = tuple(DIRECTIONS)
 WEIGHTINGS = ("lr", "uniform")
+# The objective whose gradient is taken (for g_i and g_val): a function of planner.losses.LossTerms.
+LOSSES = {
+    "total": lambda terms: terms.total,
+    "planning": lambda terms: terms.planning,  # plan trajectory + final step
+    "prediction": lambda terms: torch.stack(terms.prediction).sum(0),  # every level's NLL + CE
+}
 
 
-def planner_objective(model: torch.nn.Module, params: str = "all") -> Objective:
-    """The planner's per-scenario training loss as a function of one parameter subset."""
+def planner_objective(model: torch.nn.Module, params: str = "all", loss: str = "total") -> Objective:
+    """The planner's per-scenario training loss (or one part of it, ``LOSSES``) as a function of one
+    parameter subset."""
     from gradcurriculum.planner.losses import per_scenario_loss
     from gradcurriculum.planner.model import scope_parameters
 
-    if params not in PARAM_SUBSETS:
-        raise KeyError(f"unknown parameter subset {params!r}; known: {sorted(PARAM_SUBSETS)}")
+    check_choices(params=params, loss=loss)
     names = list(scope_parameters(model, PARAM_SUBSETS[params]))
+    term = LOSSES[loss]
     return module_objective(
-        model, lambda out, b: per_scenario_loss(out, ScenarioBatch(**b)).total, names,
+        model, lambda out, b: term(per_scenario_loss(out, ScenarioBatch(**b))), names,
         forward=lambda b: (ScenarioBatch(**b),),
     )
+
+
+def check_choices(params: str = "all", loss: str = "total", variant: str = "dot") -> None:
+    """Known parameter subset, loss term and variant, and no combination whose scores are all 0."""
+    if params not in PARAM_SUBSETS:
+        raise KeyError(f"unknown parameter subset {params!r}; known: {sorted(PARAM_SUBSETS)}")
+    if loss not in LOSSES:
+        raise KeyError(f"unknown TracIn loss {loss!r}; known: {list(LOSSES)}")
+    if variant not in VARIANTS:
+        raise KeyError(f"unknown TracIn variant {variant!r}; known: {list(VARIANTS)}")
+    if params == "head" and loss == "prediction":
+        raise ValueError("TracIn params='head' with loss='prediction': the prediction terms do not depend on the "
+                         "planning head's parameters, so every gradient would be 0; use params='all'")
+
+
+def resolve_engine(engine: str, variant: str = "dot") -> str:
+    """``auto`` -> jvp for ``dot``, vmap for ``cosine``/``self``; jvp is refused for those two."""
+    if engine == "auto":
+        return "jvp" if variant == "dot" else "vmap"
+    get_engine(engine)
+    if variant != "dot" and engine not in NORM_ENGINES:
+        raise ValueError(f"TracIn variant {variant!r} needs every scenario's gradient norm, which the {engine!r} "
+                         f"engine cannot give (one directional derivative per pass); use engine "
+                         f"{' or '.join(sorted(NORM_ENGINES))}, or auto (= vmap)")
+    return engine
+
+
+def method_label(variant: str = "dot", loss: str = "total", params: str = "all") -> str:
+    """``tracin`` for the paper's defaults, else suffixed: ``tracin-cosine-planning``, ``tracin-self-head``."""
+    parts = ["tracin"] + [x for x, default in ((variant, "dot"), (loss, "total"), (params, "all")) if x != default]
+    return "-".join(parts)
 
 
 def batches(store: ScenarioStore, rows: np.ndarray, batch_size: int, desc: str | None = None,
@@ -112,29 +183,45 @@ def parse_shard(text: str | None) -> tuple[int, int] | None:
 
 
 def tracin_at_checkpoint(model: torch.nn.Module, store: ScenarioStore, train_rows: np.ndarray,
-                         val_rows: np.ndarray, engine: str = "jvp", params: str = "all", batch_size: int = 16,
-                         progress: bool = True) -> tuple[np.ndarray, float]:
-    """Raw +g_i . g_val for ``train_rows`` under one model; returns (scores, |g_val|)."""
+                         val_rows: np.ndarray, engine: str = "auto", params: str = "all", batch_size: int = 16,
+                         progress: bool = True, variant: str = "dot",
+                         loss: str = "total") -> tuple[np.ndarray, dict]:
+    """The variant's raw score for ``train_rows`` under one model (unweighted).
+
+    Returns (scores (N,), info) with info ``g_val_norm`` (|g_val|; None for ``self``, which
+    never computes g_val) and ``grad_norm`` (|g_i| (N,); None for ``dot``).
+    """
     from gradcurriculum.planner.model import forward_ad_safe
 
-    get_engine(engine)
+    check_choices(params, loss, variant)
+    engine = resolve_engine(engine, variant)
     was_training = model.training
     model.eval()
     try:
         with forward_ad_safe():
-            obj = planner_objective(model, params)
-            g_val, _ = mean_gradient(obj, batches(store, val_rows, batch_size, "g_val", progress))
-            g_norm = float(sum(v.double().square().sum() for v in g_val.values()) ** 0.5)
-            scores = all_dots(obj, g_val, batches(store, train_rows, batch_size, f"tracin[{engine}]", progress), engine)
+            obj = planner_objective(model, params, loss)
+            g_val, g_norm = None, None
+            if variant != "self":
+                g_val, _ = mean_gradient(obj, batches(store, val_rows, batch_size, "g_val", progress))
+                g_norm = float(sum(v.double().square().sum() for v in g_val.values()) ** 0.5)
+            train = batches(store, train_rows, batch_size, f"tracin-{variant}[{engine}]", progress)
+            if variant == "dot":
+                return all_dots(obj, g_val, train, engine), {"g_val_norm": g_norm, "grad_norm": None}
+            dots, sq = all_dots_and_norms(obj, g_val, train, engine)
     finally:
         model.train(was_training)
-    return scores, g_norm
+    grad_norm = np.sqrt(sq)
+    if variant == "self":
+        return sq, {"g_val_norm": None, "grad_norm": grad_norm}
+    denom = grad_norm * g_norm
+    cosine = np.divide(dots, denom, out=np.zeros_like(dots), where=denom > 0)  # 0: no gradient, no influence
+    return cosine, {"g_val_norm": g_norm, "grad_norm": grad_norm}
 
 
 def score_tracin(
     store: ScenarioStore | str | Path,
     checkpoints: Sequence[str | Path | LoadedCheckpoint],
-    engine: str = "jvp",
+    engine: str = "auto",
     params: str = "all",
     val_filter: str | None = None,
     limit: int | None = None,
@@ -144,50 +231,67 @@ def score_tracin(
     split: str = "train",
     constant: str = "error",
     progress: bool = True,
+    variant: str = "dot",
+    loss: str = "total",
 ) -> ScoreTable:
-    """TracIn(CP) score table of the training scenarios of ``store`` (see the module docstring)."""
+    """TracIn(CP) score table of the training scenarios of ``store`` (see the module docstring).
+
+    ``engine="auto"``: jvp for ``variant="dot"``, vmap for ``cosine`` / ``self``. The metadata
+    records the variant, the loss, the engine used and every checkpoint (path, sha256, epoch,
+    preset, lr, weight, |g_val|).
+    """
     t0 = time.perf_counter()
     store = store if isinstance(store, ScenarioStore) else ScenarioStore(store)
     if not checkpoints:
         raise ValueError("TracIn needs at least one checkpoint")
     if weighting not in WEIGHTINGS:
         raise ValueError(f"unknown checkpoint weighting {weighting!r}; known: {WEIGHTINGS}")
-    if params not in PARAM_SUBSETS:
-        raise KeyError(f"unknown parameter subset {params!r}; known: {sorted(PARAM_SUBSETS)}")
-    get_engine(engine)
+    check_choices(params, loss, variant)
+    engine_requested, engine = engine, resolve_engine(engine, variant)
     rows = store.rows(split)
     if limit is not None:
         rows = rows[:limit]
     rows = shard_rows(rows, shard)
     if len(rows) == 0:
         raise ScoreError(f"no {split!r} scenarios to score in {store.root}" + (f" (shard {shard})" if shard else ""))
-    val_rows = validation_rows(store, val_filter)
+    if variant == "self" and val_filter:
+        raise ValueError(f"TracIn variant 'self' never looks at the validation set; val_filter {val_filter!r} "
+                         "would have no effect")
+    val_rows = np.zeros(0, dtype=np.int64) if variant == "self" else validation_rows(store, val_filter)
 
     total = np.zeros(len(rows))
     extra, ckpt_meta = {}, []
     for k, ck in enumerate(checkpoints):
         ck = ck if isinstance(ck, LoadedCheckpoint) else load_checkpoint(ck, store)
         weight = (ck.lr if ck.lr is not None else 1.0) if weighting == "lr" else 1.0
-        s, g_norm = tracin_at_checkpoint(ck.model, store, rows, val_rows, engine, params, batch_size, progress)
+        s, info = tracin_at_checkpoint(ck.model, store, rows, val_rows, engine, params, batch_size, progress,
+                                       variant, loss)
         total += weight * s
         if len(checkpoints) > 1:
             extra[f"tracin_ckpt{k}"] = s
-        ckpt_meta.append({**ck.provenance(weight), "g_val_norm": g_norm})
+        if info["grad_norm"] is not None:
+            extra["grad_norm" if len(checkpoints) == 1 else f"grad_norm_ckpt{k}"] = info["grad_norm"]
+        ckpt_meta.append({**ck.provenance(weight), "g_val_norm": info["g_val_norm"]})
 
     meta = {
-        "method": "tracin" if params == "all" else f"tracin-{params}",
-        "direction": DIRECTION,
+        "method": method_label(variant, loss, params),
+        "direction": DIRECTIONS[variant],
+        "variant": variant,
+        "loss": loss,
         "engine": engine,
+        "engine_requested": engine_requested,
         "params": params,
         "params_note": None if params == "all" else
         "APPROXIMATION: gradients of the planning-head parameters only (only the planning loss reaches them)",
         "checkpoints": ckpt_meta,
         "checkpoint_weighting": weighting,
+        "variant_note": None if variant != "self" else
+        "self-influence |g_i|^2 never looks at g_val: it ranks suspicious scenarios, not useful ones",
         "dataset": str(store.root),
         "dataset_hash": store.content_hash,
         "split": split,
         "val_filter": val_filter,
-        "num_val": int(len(val_rows)),
+        "num_val": None if variant == "self" else int(len(val_rows)),
         "limit": limit,
         "shard": None if shard is None else f"{shard[0]}/{shard[1]}",
         "batch_size": batch_size,
@@ -199,8 +303,8 @@ def score_tracin(
     return make_table(store.scenario_ids[rows], total, meta, extra, constant)
 
 
-_SHARD_CONSISTENT = ("method", "engine", "params", "checkpoint_weighting", "dataset_hash", "split", "val_filter",
-                     "limit")
+_SHARD_CONSISTENT = ("method", "variant", "loss", "engine", "params", "checkpoint_weighting", "dataset_hash", "split",
+                     "val_filter", "limit")
 
 
 def merge_shards(tables: Sequence[ScoreTable], constant: str = "error") -> ScoreTable:

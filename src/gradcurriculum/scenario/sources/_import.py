@@ -52,13 +52,15 @@ def run_import(
     overwrite: bool = False,
     progress: bool = True,
     split_spec: SplitSpec | None = None,
+    extra_schema: dict | None = None,
 ) -> SourceImportReport:
-    """Convert every input into one store; ``split_spec`` reassigns the split column by group at the end."""
+    """Convert every input into one store; ``split_spec`` reassigns the split column by group at the end;
+    ``extra_schema`` goes into its schema.json."""
     skipped: list[str] = []
     files = 0
     ids: set[str] = set()
     try:
-        with StoreWriter(out_dir, overwrite=overwrite, split=split_spec) as writer:
+        with StoreWriter(out_dir, overwrite=overwrite, split=split_spec, extra_schema=extra_schema) as writer:
             pool = Pool(workers) if workers > 1 and len(inputs) > 1 else None
             try:
                 results = pool.imap(convert, inputs, chunksize=1) if pool else map(convert, inputs)

@@ -13,20 +13,35 @@ writes for padding, once, here (never at training time):
 
 Files are opened with ``allow_pickle=False``: an object array inside an ``.npz`` is
 rejected, never unpickled.
+
+The format has no manifest either. So that extra manifest columns (``corrupted`` of a store
+made by ``data corrupt``, ``merged_from``, ...) and the schema's ``corruption`` block survive an
+export and re-import, an export of a store that has any writes two sidecar files beside the
+``.npz`` files (GameFormer's loaders read ``*.npz`` only and ignore them):
+
+- ``gradcurriculum_manifest.parquet``: the store's manifest, one row per file, plus a column
+  ``file`` (the file's path relative to the export directory, e.g. ``train/map_token.npz``);
+- ``gradcurriculum_schema.json``: ``{"source": {path, content_hash}, "corruption": {...}}``.
+
+An import that finds them restores every extra column by ``file`` (a file the sidecar does not
+list gets ``corrupted = False`` and missing values elsewhere) and the ``corruption`` block; the
+contract columns are the import's own, as without a sidecar.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 from tqdm import tqdm
 
-from gradcurriculum.io import publish_dir, temp_dir_beside
-from gradcurriculum.scenario.contract import FIELD_BY_NAME, FIELDS, NPZ_KEYS, validate_sample
+from gradcurriculum.io import publish_dir, temp_dir_beside, write_json_atomic
+from gradcurriculum.scenario.contract import FIELD_BY_NAME, FIELDS, MANIFEST_COLUMNS, NPZ_KEYS, validate_sample
 from gradcurriculum.scenario.sources._import import (
     CONVERSION_ERRORS,
     SourceImportReport,
@@ -34,10 +49,13 @@ from gradcurriculum.scenario.sources._import import (
     run_import,
 )
 from gradcurriculum.scenario.splits import SplitSpec
-from gradcurriculum.scenario.store import ScenarioStore
+from gradcurriculum.scenario.store import CORRUPTED_COLUMN, CORRUPTION_KEY, ScenarioStore
 
 SOURCE = "gameformer_npz"
 _STRING_KEYS = ("map_name", "token")
+SIDECAR_MANIFEST = "gradcurriculum_manifest.parquet"  # extra manifest columns by exported file (docstring)
+SIDECAR_SCHEMA = "gradcurriculum_schema.json"  # the source store and its corruption block
+SIDECAR_FILE_COLUMN = "file"
 
 
 class NpzError(ValueError):
@@ -121,14 +139,54 @@ def find_npz_files(src_dir: str | Path, split_from_subdirs: bool = False) -> lis
     return files
 
 
-def _read_or_error(item: tuple[Path, str]):
+def _read_or_error(item: tuple[Path, str], extras: dict[str, dict] | None = None, root: Path | None = None):
     path, split = item
     try:
-        return [read_npz(path, split)], None
+        sample, meta = read_npz(path, split)
     except NpzError as e:
         return None, str(e)
     except CONVERSION_ERRORS as e:  # last resort: a field this reader does not check by name
         return None, conversion_error(path, e)
+    if extras is not None:
+        meta.update(extras.get(path.relative_to(root).as_posix(), extras[""]))
+    return [(sample, meta)], None
+
+
+class _ReadWithSidecar:
+    """``_read_or_error`` that adds each file's extra manifest columns (picklable, for the pool)."""
+
+    def __init__(self, root: Path, extras: dict[str, dict]):
+        self.root, self.extras = root, extras
+
+    def __call__(self, item: tuple[Path, str]):
+        return _read_or_error(item, self.extras, self.root)
+
+
+def read_sidecar(src_dir: Path) -> tuple[dict[str, dict] | None, dict]:
+    """(extra columns by relative file path, with "" the defaults for unlisted files; schema extras),
+    or (None, {}) when the directory has no sidecar."""
+    man_path, schema_path = src_dir / SIDECAR_MANIFEST, src_dir / SIDECAR_SCHEMA
+    if not man_path.is_file():
+        return None, {}
+    try:
+        man = pd.read_parquet(man_path)
+    except (OSError, ValueError) as e:
+        raise NpzError(f"{man_path}: cannot be read as a parquet sidecar manifest ({e})") from None
+    if SIDECAR_FILE_COLUMN not in man.columns:
+        raise NpzError(f"{man_path}: missing column {SIDECAR_FILE_COLUMN!r} (the exported file of each row)")
+    cols = [c for c in man.columns if c not in MANIFEST_COLUMNS and c != SIDECAR_FILE_COLUMN]
+    extras = {str(f): dict(zip(cols, vals, strict=True))
+              for f, vals in zip(man[SIDECAR_FILE_COLUMN], man[cols].itertuples(index=False), strict=True)}
+    extras[""] = {c: (False if c == CORRUPTED_COLUMN else None) for c in cols}
+    schema: dict = {}
+    if schema_path.is_file():
+        try:
+            side = json.loads(schema_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise NpzError(f"{schema_path}: not valid JSON ({e})") from None
+        if isinstance(side, dict) and isinstance(side.get(CORRUPTION_KEY), dict):
+            schema[CORRUPTION_KEY] = side[CORRUPTION_KEY]
+    return extras, schema
 
 
 def import_npz_dir(
@@ -145,11 +203,14 @@ def import_npz_dir(
 
     Without ``skip_invalid`` the first bad file raises NpzError and no store is written.
     ``split_spec`` splits the store into train / val by group (the file) as it is written,
-    replacing the splits ``split_from_subdirs`` read.
+    replacing the splits ``split_from_subdirs`` read. A sidecar written by ``export_npz_dir``
+    restores the extra manifest columns and the corruption block (module docstring).
     """
     files = find_npz_files(src_dir, split_from_subdirs)
-    return run_import(files, _read_or_error, out_dir, NpzError, "import npz", skip_invalid, workers, overwrite,
-                      progress, split_spec)
+    extras, schema = read_sidecar(Path(src_dir))
+    convert = _read_or_error if extras is None else _ReadWithSidecar(Path(src_dir), extras)
+    return run_import(files, convert, out_dir, NpzError, "import npz", skip_invalid, workers, overwrite,
+                      progress, split_spec, extra_schema=schema)
 
 
 def sample_to_npz_arrays(sample: dict[str, np.ndarray], map_name: str, token: str) -> dict[str, np.ndarray]:
@@ -173,12 +234,14 @@ def export_npz_dir(
     """Write every scenario of a store as a GameFormer ``.npz`` (uncompressed, as the release).
 
     Files go to a temporary sibling directory that is renamed to ``out_dir`` at the end.
-    With ``split`` subdirectories if the store has more than one split.
+    With ``split`` subdirectories if the store has more than one split. A store with extra
+    manifest columns or a corruption block also gets the sidecar files (module docstring).
     """
     store = ScenarioStore(store_dir)
     tmp = temp_dir_beside(out_dir, overwrite)
     splits = store.manifest["split"].astype(str).to_numpy()
     by_split = len(set(splits)) > 1
+    files = []
     try:
         for row, (name, arrays) in enumerate(
             tqdm(iter_npz_exports(store), total=len(store), desc="export npz", disable=not progress)
@@ -188,6 +251,13 @@ def export_npz_dir(
             if (target / name).exists():
                 raise FileExistsError(f"two scenarios export to {target / name}: map_name + token not unique")
             np.savez(target / name, **arrays)
+            files.append((target / name).relative_to(tmp).as_posix())
+        if store.extra_columns or CORRUPTION_KEY in store.schema:
+            store.manifest.assign(**{SIDECAR_FILE_COLUMN: files}).to_parquet(tmp / SIDECAR_MANIFEST, index=False)
+            side = {"source": {"path": str(store.root), "content_hash": store.content_hash}}
+            if CORRUPTION_KEY in store.schema:
+                side[CORRUPTION_KEY] = store.schema[CORRUPTION_KEY]
+            write_json_atomic(tmp / SIDECAR_SCHEMA, side)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
