@@ -77,3 +77,18 @@ def tiny_overrides(store, out, *extra: str) -> list[str]:
     """Overrides that train the tiny planner on a small store in about a second per epoch."""
     return [f"data={store}", f"out={out}", "preset=tiny", "seed=7", "epochs=2", "batch_size=4", "accumulate=1",
             "lr=1e-3", "lr_step_epochs=1", "progress_bar=false", "accelerator=cpu", *extra]
+
+
+def record_trained_rows(monkeypatch) -> list[int]:
+    """Spy on the trainer: the store rows of every training batch it steps on, in order."""
+    from gradcurriculum.training.module import PlannerModule
+
+    seen: list[int] = []
+    original = PlannerModule.training_step
+
+    def spy(self, batch, batch_idx):
+        seen.extend(batch.index.tolist())
+        return original(self, batch, batch_idx)
+
+    monkeypatch.setattr(PlannerModule, "training_step", spy)
+    return seen

@@ -10,9 +10,8 @@ import pytest
 from gradcurriculum.curriculum.weightings import SelectionWeighting, SubsetWeighting
 from gradcurriculum.scenario.store import ScenarioStore, write_store
 from gradcurriculum.training.data import EpochSampler, EpochWeights
-from gradcurriculum.training.module import PlannerModule
 from gradcurriculum.training.weighting import Weighting
-from scenes import make_items, tiny_overrides
+from scenes import make_items, record_trained_rows, tiny_overrides
 
 IDS = np.array([f"s{i}" for i in range(10)])
 SCORES = pd.Series(np.linspace(0, 1, 10), index=IDS)
@@ -24,17 +23,6 @@ def store_dir(tmp_path_factory):
     return write_store(tmp_path_factory.mktemp("sel") / "store", items)
 
 
-def _record_indices(monkeypatch) -> list[int]:
-    """Store rows of every training batch the trainer steps on."""
-    seen: list[int] = []
-    original = PlannerModule.training_step
-
-    def spy(self, batch, batch_idx):
-        seen.extend(batch.index.tolist())
-        return original(self, batch, batch_idx)
-
-    monkeypatch.setattr(PlannerModule, "training_step", spy)
-    return seen
 
 
 def test_selection_and_subset_take_either_mechanism():
@@ -82,7 +70,7 @@ def test_a_selection_run_trains_only_on_the_selected_scenarios(store_dir, tmp_pa
     store = ScenarioStore(store_dir)
     rows = store.rows("train")
     scores = pd.Series(np.linspace(0, 1, len(rows)), index=store.scenario_ids[rows])
-    seen = _record_indices(monkeypatch)
+    seen = record_trained_rows(monkeypatch)
     cfg = load_config("paper", tiny_overrides(store_dir, tmp_path / "run", "epochs=2", f"weighting={mechanism}"))
     result = train(cfg, SelectionWeighting(scores, fraction=0.25, which="top", mechanism=mechanism))
     top3 = set(rows[-3:].tolist())

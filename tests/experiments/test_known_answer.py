@@ -20,9 +20,8 @@ from gradcurriculum.experiments.grid import (
 )
 from gradcurriculum.experiments.methods import DEFAULT_METHODS, SCORES, get_method
 from gradcurriculum.scenario.store import ScenarioStore, write_store
-from gradcurriculum.training.module import PlannerModule
 from gradcurriculum.valuation.scores import file_sha256, read_scores
-from scenes import make_items
+from scenes import make_items, record_trained_rows
 
 CORRUPTED = {2, 5, 11, 17}  # positions of the corrupted training scenarios (of 20)
 
@@ -49,16 +48,6 @@ def grid_cfg(store, out, *extra, preset="tiny"):
                                      "train.epochs=2", *extra])
 
 
-def _record_indices(monkeypatch) -> list[int]:
-    seen: list[int] = []
-    original = PlannerModule.training_step
-
-    def spy(self, batch, batch_idx):
-        seen.extend(batch.index.tolist())
-        return original(self, batch, batch_idx)
-
-    monkeypatch.setattr(PlannerModule, "training_step", spy)
-    return seen
 
 
 # ---------------------------------------------------------------- keys and presets
@@ -125,7 +114,7 @@ def test_oracle_trains_only_on_the_clean_rows(corrupted_store, tmp_path, monkeyp
     store = ScenarioStore(corrupted_store)
     train_rows = store.rows("train")
     clean = {int(r) for i, r in enumerate(train_rows) if i not in CORRUPTED}
-    seen = _record_indices(monkeypatch)
+    seen = record_trained_rows(monkeypatch)
     result = run_grid(grid_cfg(corrupted_store, tmp_path / "g", "methods=[oracle]", f"mechanism={mechanism}"))
     assert not result.failed, [o.error for o in result.failed]
     assert len(seen) == 2 * len(clean), "the clean scenarios' count per epoch"

@@ -12,27 +12,15 @@ from gradcurriculum.curriculum.weightings import SelectionWeighting, SelfPacedWe
 from gradcurriculum.planner.losses import per_scenario_loss
 from gradcurriculum.scenario.store import ScenarioStore
 from gradcurriculum.training import train
-from gradcurriculum.training.module import PlannerModule
 from gradcurriculum.training.recipe import build_module
-
-
-def _record_indices(monkeypatch) -> list[int]:
-    seen: list[int] = []
-    original = PlannerModule.training_step
-
-    def spy(self, batch, batch_idx):
-        seen.extend(batch.index.tolist())
-        return original(self, batch, batch_idx)
-
-    monkeypatch.setattr(PlannerModule, "training_step", spy)
-    return seen
+from scenes import record_trained_rows
 
 
 def test_selection_trains_on_exactly_the_top_k(make_cfg, store_dir, monkeypatch):
     store = ScenarioStore(store_dir)
     train_rows = store.rows("train")
     scores = pd.Series(np.linspace(0, 1, len(train_rows)), index=store.scenario_ids[train_rows])
-    seen = _record_indices(monkeypatch)
+    seen = record_trained_rows(monkeypatch)
     train(make_cfg("epochs=2"), SelectionWeighting(scores, fraction=0.25, which="top"))
     top3 = set(train_rows[-3:].tolist())  # the highest scores are the last rows
     assert len(seen) == 2 * 3 and set(seen) == top3
@@ -58,7 +46,7 @@ def test_spl_weights_come_from_the_current_model_losses(make_cfg, store_dir, tmp
         return w
 
     monkeypatch.setattr(SelfPacedWeighting, "weights", spy)
-    seen = _record_indices(monkeypatch)
+    seen = record_trained_rows(monkeypatch)
     train(cfg, SelfPacedWeighting(start_fraction=0.5, full_epoch=4))
     np.testing.assert_allclose(captured["losses"], expected, rtol=1e-5)
     easiest = rows[np.argsort(expected)[:6]]
