@@ -56,14 +56,14 @@ def make_store(root: Path, train: int, val: int, seed: int) -> Path:
     return root
 
 
-def corrupt(src: Path, out: Path, fraction: float, seed: int) -> tuple[Path, dict]:
-    """``data corrupt --kind swap-future`` (``gradcurriculum.scenario.corrupt``); reused if ``out`` exists."""
+def corrupt(src: Path, out: Path, fraction: float, seed: int, kind: str = "swap-future") -> tuple[Path, dict]:
+    """``data corrupt --kind KIND`` (``gradcurriculum.scenario.corrupt``); reused if ``out`` exists."""
     from gradcurriculum.scenario.corrupt import corrupt_store
     from gradcurriculum.scenario.store import CORRUPTION_KEY
 
     if (out / "schema.json").is_file():
         return out, json.loads((out / "schema.json").read_text())[CORRUPTION_KEY]
-    return corrupt_store(src, out, kind="swap-future", fraction=fraction, seed=seed)
+    return corrupt_store(src, out, kind=kind, fraction=fraction, seed=seed)
 
 
 # --- 2. training -------------------------------------------------------------------------------
@@ -85,26 +85,42 @@ def train_uniform(store: Path, run_dir: Path, seed: int) -> tuple[Path, dict]:
 # --- 3. scores ---------------------------------------------------------------------------------
 
 
-def all_scores(store, ckpt: Path, out_dir: Path, batch_size: int) -> tuple[list[Path], dict]:
+def all_scores(store, ckpt: Path, out_dir: Path, batch_size: int, quick: bool = False,
+               first_ckpt: Path | None = None) -> tuple[list[Path], dict]:
     """Every score file (reused when ``out_dir`` has it); the last three re-score TracIn with the
-    planner's ``speed_floor=straight_through`` (the same plans; the gradient passes the floor)."""
+    planner's ``speed_floor=straight_through`` (the same plans; the gradient passes the floor).
+
+    ``quick``: loss, metadata, TracIn dot / cosine / self on the total loss, cosine on the prediction
+    loss, and dot on the total loss at the *first* epoch's checkpoint (``first_ckpt``), the
+    checkpoint reading that detected best on swap-future."""
     from gradcurriculum.valuation.checkpoints import load_checkpoint
     from gradcurriculum.valuation.loss import score_loss
     from gradcurriculum.valuation.metadata import score_metadata
-    from gradcurriculum.valuation.scores import write_scores
     from gradcurriculum.valuation.tracin import score_tracin
 
-    paths, times = [], {}
     jobs = [("loss", lambda: score_loss(store, ckpt, progress=False)),
             ("metadata", lambda: score_metadata(store, progress=False))]
     jobs += [(f"tracin-{v}-{lo}", lambda v=v, lo=lo: score_tracin(
         store, [ckpt], variant=v, loss=lo, weighting="uniform", batch_size=batch_size, progress=False))
-        for lo in LOSSES for v in VARIANTS]
+        for lo in LOSSES for v in VARIANTS
+        if not quick or lo == "total" or (v, lo) == ("cosine", "prediction")]
+    if quick:
+        jobs.append(("tracin-dot-total-first-epoch", lambda: score_tracin(
+            store, [first_ckpt], variant="dot", loss="total", weighting="uniform", batch_size=batch_size,
+            progress=False)))
+        return _run_jobs(jobs, out_dir)
     st = load_checkpoint(ckpt, store)
     st.model.planning_head.speed_floor = "straight_through"  # forward unchanged, so the trained weights fit
     jobs += [(f"tracin-{v}-{lo}-straight-through", lambda v=v, lo=lo: score_tracin(
         store, [st], variant=v, loss=lo, weighting="uniform", batch_size=batch_size, progress=False))
         for v, lo in (("dot", "total"), ("dot", "planning"), ("self", "planning"))]
+    return _run_jobs(jobs, out_dir)
+
+
+def _run_jobs(jobs, out_dir: Path) -> tuple[list[Path], dict]:
+    from gradcurriculum.valuation.scores import write_scores
+
+    paths, times = [], {}
     for name, job in jobs:
         t0 = time.perf_counter()
         path = out_dir / f"{name}.parquet"
@@ -238,6 +254,9 @@ def main() -> None:
     ap.add_argument("--run-seed", type=int, default=3407, help="Training seed.")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=16, help="Scenarios per scoring pass.")
+    ap.add_argument("--kind", default="swap-future", help="Corruption kind (data corrupt --kind).")
+    ap.add_argument("--quick", action="store_true",
+                    help="Fewer scores (see all_scores) and no hypothesis measurements: for the other kinds.")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work = args.work or Path(tempfile.mkdtemp(prefix="known-answer-"))
@@ -247,26 +266,30 @@ def main() -> None:
 
     t0 = time.perf_counter()
     clean = make_store(work / "clean", args.train, args.val, args.seed)
-    path, corruption = corrupt(clean, work / "corrupt", args.fraction, args.seed)
+    path, corruption = corrupt(clean, work / f"corrupt-{args.kind}", args.fraction, args.seed, args.kind)
     store = ScenarioStore(path)
     labels = corrupted_labels(store)
     t_data = time.perf_counter() - t0
-    print(f"store {path}: {int(labels.sum())} of {len(labels)} training futures swapped "
+    print(f"store {path}: {int(labels.sum())} of {len(labels)} training scenarios corrupted ({args.kind}) "
           f"{t_data:.0f} s", flush=True)
 
     t0 = time.perf_counter()
-    ckpt, final = train_uniform(path, work / "run", args.run_seed)
+    ckpt, final = train_uniform(path, work / f"run-{args.kind}", args.run_seed)
     t_train = time.perf_counter() - t0
     print(f"trained {ckpt} in {t_train:.0f} s: val planADE {final.get('val_plan_ade')}", flush=True)
 
     t0 = time.perf_counter()
-    paths, times = all_scores(store, ckpt, work / "scores", args.batch_size)
-    det = score_detection(store, paths, RESULTS / "known_answer_detection")
+    from gradcurriculum.training.checkpoint import list_epoch_checkpoints
+
+    first = list_epoch_checkpoints(ckpt.parent)[0][1]
+    paths, times = all_scores(store, ckpt, work / f"scores-{args.kind}", args.batch_size, args.quick, first)
+    name = "known_answer_detection" + ("" if args.kind == "swap-future" else f"_{args.kind}")
+    det = score_detection(store, paths, RESULTS / name)
     t_scores = time.perf_counter() - t0
     print(det["markdown"], flush=True)
 
     t0 = time.perf_counter()
-    hyp = hypotheses(ckpt, store, labels, args.batch_size)
+    hyp = {"global": {}} if args.quick else hypotheses(ckpt, store, labels, args.batch_size)
     t_hyp = time.perf_counter() - t0
     print("hypotheses (means over clean / corrupted training scenarios; AUC of the value itself, high = corrupted):")
     for key, v in hyp.items():
@@ -279,7 +302,8 @@ def main() -> None:
     result = {
         "command": "python benchmarks/known_answer_detection.py "
                    f"--train {args.train} --val {args.val} --fraction {args.fraction} --seed {args.seed} "
-                   f"--run-seed {args.run_seed} --threads {args.threads}",
+                   f"--run-seed {args.run_seed} --threads {args.threads} --kind {args.kind}"
+                   + (" --quick" if args.quick else ""),
         "machine": {"platform": platform.platform(), "threads": args.threads, "torch": torch.__version__},
         "store": {"corruption": corruption, "n_train": len(labels), "n_corrupted": int(labels.sum())},
         "run": {"recipe": "GRID_PRESETS['demo']", "seed": args.run_seed, "checkpoint": ckpt.name,
@@ -291,8 +315,8 @@ def main() -> None:
     }
     from gradcurriculum.io import write_json_atomic
 
-    write_json_atomic(RESULTS / "known_answer_detection.json", json.loads(json.dumps(result, default=str)))
-    print(f"wrote {RESULTS / 'known_answer_detection.json'}")
+    write_json_atomic(RESULTS / f"{name}.json", json.loads(json.dumps(result, default=str)))
+    print(f"wrote {RESULTS / f'{name}.json'}")
 
 
 if __name__ == "__main__":

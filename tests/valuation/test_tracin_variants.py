@@ -26,8 +26,12 @@ def rel_err(a, b) -> float:
     return float(np.abs(np.asarray(a) - np.asarray(b)).max() / np.abs(np.asarray(b)).max())
 
 
-def loss_term(terms, loss: str) -> torch.Tensor:
-    """Written out from LossTerms' fields, not through tracin.LOSSES."""
+def loss_term(terms, loss: str, out=None, b=None) -> torch.Tensor:
+    """Written out from LossTerms' fields (and, for planning-l2, from the plan), not through tracin.LOSSES."""
+    if loss == "planning-l2":
+        diff = out.plan - b.ego_future  # (1, T, 3); yaw wrapped through atan2, not the package's wrap_angle
+        yaw = torch.atan2(torch.sin(diff[..., 2]), torch.cos(diff[..., 2]))
+        return 0.5 * (diff[..., 0] ** 2 + diff[..., 1] ** 2 + yaw**2).mean(-1) / 3
     if loss == "total":
         return terms.total
     if loss == "planning":
@@ -41,7 +45,8 @@ def hand_grads(model, store, rows, loss: str = "total", scope: str = "all") -> n
     out = []
     for r in rows:
         b = store.batch(np.array([r]))
-        value = loss_term(per_scenario_loss(model(b), b), loss).sum()
+        out_b = model(b)
+        value = loss_term(per_scenario_loss(out_b, b), loss, out_b, b).sum()
         g = torch.autograd.grad(value, params, allow_unused=True)
         out.append(np.concatenate([(torch.zeros_like(p) if x is None else x).double().flatten().numpy()
                                    for p, x in zip(params, g, strict=True)]))
@@ -88,7 +93,7 @@ def test_norm_variants_match_hand_loop(vstore, ckpts, hand, variant, engine):
 
 
 @pytest.mark.parametrize(("variant", "engine"), [("dot", "jvp"), ("cosine", "vmap"), ("self", "loop")])
-@pytest.mark.parametrize("loss", ["planning", "prediction"])
+@pytest.mark.parametrize("loss", ["planning", "prediction", "planning-l2"])
 def test_loss_terms_match_hand_loop(vstore, ckpts, hand, loss, variant, engine):
     g, gv = hand(loss)
     t = score_tracin(vstore, ckpts[:1], engine=engine, variant=variant, loss=loss, weighting="uniform",

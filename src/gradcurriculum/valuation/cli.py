@@ -81,7 +81,8 @@ def tracin(
                     "self (|g_i|^2, self-influence: higher = more suspicious; never looks at g_val)."),
     loss: str = typer.Option(
         "total", help="Objective differentiated for g_i and g_val: total (training loss) | planning "
-                      "(plan trajectory + final) | prediction (every level's NLL + CE)."),
+                      "(plan trajectory + final, SmoothL1) | prediction (every level's NLL + CE) | planning-l2 "
+                      "(scoring only: the plan's squared error, whose gradient grows with the error)."),
     engine: str = typer.Option(
         "auto", help="auto (jvp for dot, vmap for cosine/self) | jvp (batched forward-mode; dot only) | "
                      "vmap (per-example gradients) | loop (reference)."),

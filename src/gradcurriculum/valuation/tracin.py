@@ -43,6 +43,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from gradcurriculum.planner.losses import per_scenario_loss
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.store import ScenarioStore
 from gradcurriculum.valuation.checkpoints import LoadedCheckpoint, load_checkpoint
@@ -70,24 +71,39 @@ DIRECTIONS = {
 VARIANTS = tuple(DIRECTIONS)
 WEIGHTINGS = ("lr", "uniform")
 # The objective whose gradient is taken (for g_i and g_val): a function of planner.losses.LossTerms.
+def _planning_l2(out, batch: ScenarioBatch) -> torch.Tensor:
+    """(B,) half the mean squared plan error [m^2, rad^2] over the 80 steps and x, y, yaw (yaw wrapped).
+
+    A scoring objective, not a training loss: SmoothL1's slope is capped at 1 beyond 1 m, so a
+    scenario whose future is 25 m off pulls no harder than one 2 m off; the L2 gradient grows with
+    the error, as the prediction NLL's does (issue 16's diagnosis).
+    """
+    from gradcurriculum.planner.planning_head import wrap_angle
+
+    diff = out.plan - batch.ego_future.to(out.plan.dtype)  # (B, T, 3)
+    diff = torch.cat([diff[..., :2], wrap_angle(diff[..., 2:])], dim=-1)
+    return 0.5 * diff.square().mean((1, 2))
+
+
+# The objective whose gradient is taken, as a function of (planner output, batch) -> (B,).
 LOSSES = {
-    "total": lambda terms: terms.total,
-    "planning": lambda terms: terms.planning,  # plan trajectory + final step
-    "prediction": lambda terms: torch.stack(terms.prediction).sum(0),  # every level's NLL + CE
+    "total": lambda out, b: per_scenario_loss(out, b).total,
+    "planning": lambda out, b: per_scenario_loss(out, b).planning,  # plan trajectory + final step (SmoothL1)
+    "prediction": lambda out, b: torch.stack(per_scenario_loss(out, b).prediction).sum(0),  # every level's NLL + CE
+    "planning-l2": _planning_l2,  # scoring only: the plan's squared error (see _planning_l2)
 }
 
 
 def planner_objective(model: torch.nn.Module, params: str = "all", loss: str = "total") -> Objective:
     """The planner's per-scenario training loss (or one part of it, ``LOSSES``) as a function of one
     parameter subset."""
-    from gradcurriculum.planner.losses import per_scenario_loss
     from gradcurriculum.planner.model import scope_parameters
 
     check_choices(params=params, loss=loss)
     names = list(scope_parameters(model, PARAM_SUBSETS[params]))
     term = LOSSES[loss]
     return module_objective(
-        model, lambda out, b: term(per_scenario_loss(out, ScenarioBatch(**b))), names,
+        model, lambda out, b: term(out, ScenarioBatch(**b)), names,
         forward=lambda b: (ScenarioBatch(**b),),
     )
 
