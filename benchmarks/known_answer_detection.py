@@ -91,8 +91,8 @@ def all_scores(store, ckpt: Path, out_dir: Path, batch_size: int, quick: bool = 
     planner's ``speed_floor=straight_through`` (the same plans; the gradient passes the floor).
 
     ``quick``: loss, metadata, TracIn dot / cosine / self on the total loss, cosine on the prediction
-    loss, and dot on the total loss at the *first* epoch's checkpoint (``first_ckpt``), the
-    checkpoint reading that detected best on swap-future."""
+    loss, and dot / total and cosine / prediction at the *first* epoch's checkpoint (``first_ckpt``),
+    the checkpoint that detected best on swap-future."""
     from gradcurriculum.valuation.checkpoints import load_checkpoint
     from gradcurriculum.valuation.loss import score_loss
     from gradcurriculum.valuation.metadata import score_metadata
@@ -105,9 +105,9 @@ def all_scores(store, ckpt: Path, out_dir: Path, batch_size: int, quick: bool = 
         for lo in LOSSES for v in VARIANTS
         if not quick or lo == "total" or (v, lo) == ("cosine", "prediction")]
     if quick:
-        jobs.append(("tracin-dot-total-first-epoch", lambda: score_tracin(
-            store, [first_ckpt], variant="dot", loss="total", weighting="uniform", batch_size=batch_size,
-            progress=False)))
+        jobs += [(f"tracin-{v}-{lo}-first-epoch", lambda v=v, lo=lo: score_tracin(
+            store, [first_ckpt], variant=v, loss=lo, weighting="uniform", batch_size=batch_size, progress=False))
+            for v, lo in (("dot", "total"), ("cosine", "prediction"))]
         return _run_jobs(jobs, out_dir)
     st = load_checkpoint(ckpt, store)
     st.model.planning_head.speed_floor = "straight_through"  # forward unchanged, so the trained weights fit

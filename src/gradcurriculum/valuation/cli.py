@@ -104,7 +104,7 @@ def tracin(
     table = _run(score_tracin, data, ckpt, engine=engine, params=params, val_filter=val_filter, limit=limit,
                  shard=shard_t, weighting=weighting, batch_size=batch_size, constant=constant, progress=progress,
                  variant=variant, loss=loss)
-    if engine == "auto" and table.meta["engine"] != "jvp":
+    if engine == "auto" and table.meta.get("engine", "jvp") != "jvp":
         typer.echo(f"variant {variant}: per-scenario gradient norms on the {table.meta['engine']} engine", err=True)
     _write(table, out, csv)
 
