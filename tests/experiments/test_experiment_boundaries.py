@@ -63,7 +63,7 @@ def _foreign_run_dir(out, method, seed):
 
 
 @pytest.mark.parametrize("override, message", [
-    ("tracin_checkpoints=last", "key 'tracin_checkpoints': 'last' is not one of ('final', 'best', 'all')"),
+    ("tracin_checkpoints=last", "key 'tracin_checkpoints': 'last' is not one of ('final', 'best', 'all', 'first')"),
     ("mechanism=both", "key 'mechanism': 'both' is not one of ('loss', 'sampling')"),
     ("max_parallel=-1", "key 'max_parallel': must be >= 0, got -1"),
     ("closed_loop_replan_every=0", "key 'closed_loop_replan_every': must be >= 1, got 0"),

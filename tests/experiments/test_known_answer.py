@@ -13,6 +13,7 @@ from gradcurriculum.config import ConfigError
 from gradcurriculum.experiments.grid import (
     GRID_PRESETS,
     GridError,
+    compute_scores,
     load_grid_config,
     run_dir_of,
     run_grid,
@@ -57,7 +58,8 @@ def test_tracin_checkpoints_key():
     assert load_grid_config("tiny", ["data=d", "out=o"]).tracin_checkpoints == "final", "the paper's is the default"
     for ok in ("final", "best", "all"):
         assert load_grid_config("tiny", ["data=d", "out=o", f"tracin_checkpoints={ok}"]).tracin_checkpoints == ok
-    with pytest.raises(ConfigError, match=r"key 'tracin_checkpoints': 'last' is not one of \('final', 'best', 'all'\)"):
+    with pytest.raises(ConfigError,
+                       match=r"key 'tracin_checkpoints': 'last' is not one of \('final', 'best', 'all', 'first'\)"):
         load_grid_config("tiny", ["data=d", "out=o", "tracin_checkpoints=last"])
 
 
@@ -196,3 +198,34 @@ def test_tracin_checkpoint_choices(hybrid_grid, tmp_path):
     assert tracin_checkpoint_files(load_grid_config("tiny", ["data=d", "out=o", "tracin_checkpoints=best"]),
                                    lone) == [lone]
 
+
+
+def test_tracin_variant_and_loss_keys_are_validated():
+    base = ["data=d", "out=o"]
+    cfg = load_grid_config("tiny", base)
+    assert (cfg.tracin_variant, cfg.tracin_loss) == ("dot", "total"), "the paper's score is the default"
+    with pytest.raises(ConfigError, match="key 'tracin_variant': 'dots' is not one of"):
+        load_grid_config("tiny", [*base, "tracin_variant=dots"])
+    with pytest.raises(ConfigError, match="key 'tracin_loss': 'plan' is not one of"):
+        load_grid_config("tiny", [*base, "tracin_loss=plan"])
+    with pytest.raises(ConfigError, match="the jvp engine cannot give; add tracin_engine=vmap"):
+        load_grid_config("tiny", [*base, "tracin_variant=cosine"])
+    assert load_grid_config("tiny", [*base, "tracin_variant=cosine", "tracin_engine=vmap"]).tracin_variant == "cosine"
+
+
+def test_grid_scores_the_chosen_variant_at_the_first_checkpoint(hybrid_grid, tmp_path):
+    cfg, result = hybrid_grid
+    ref = run_dir_of(result.out, "uniform", 1)
+    first = ref / "checkpoints" / "epoch=01.ckpt"
+    other = load_grid_config("tiny", [f"data={cfg.data}", f"out={tmp_path / 'g'}", "tracin_checkpoints=first",
+                                      "tracin_variant=cosine", "tracin_loss=prediction", "tracin_engine=vmap"])
+    assert tracin_checkpoint_files(other, ref / "best.ckpt") == [first]
+    files = compute_scores(other, {"tracin"}, ref / "best.ckpt")
+    table = read_scores(files["tracin"])
+    assert (table.meta["variant"], table.meta["loss"], table.meta["tracin_checkpoints"]) == \
+        ("cosine", "prediction", "first")
+    assert [c["path"] for c in table.meta["checkpoints"]] == [str(first)]
+    cos = table.frame["score"].to_numpy()
+    assert np.all(np.abs(cos) <= 1 + 1e-6), "a cosine"
+    paper = read_scores(result.out / "scores" / "tracin.parquet")
+    assert paper.meta["variant"] == "dot" and not np.allclose(paper.frame["score"].to_numpy(), cos)

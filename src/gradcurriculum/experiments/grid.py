@@ -48,7 +48,7 @@ METRICS = {
     "pred_ade_top": "val_pred_ade_top", "pred_fde_top": "val_pred_fde_top", "val_loss": "val_loss",
 }
 BACKENDS = ("local", "ray")
-TRACIN_CHECKPOINTS = ("final", "best", "all")
+TRACIN_CHECKPOINTS = ("final", "best", "all", "first")
 
 
 @dataclass
@@ -78,6 +78,12 @@ class GridConfig:
     # all = TracInCP over every epoch checkpoint, each weighted by its learning rate. The loss score
     # reads the same single checkpoint (best.ckpt under all), so the two describe one model.
     tracin_checkpoints: str = "final"
+    # (first = the first epoch's checkpoint, eta = 1: not the paper's, but where the known-answer
+    # benchmark finds swapped futures best; see README "Known-answer validation".)
+    # The TracIn score the curricula read (valuation/tracin.py): the paper's dot product of the total
+    # loss by default; cosine / self need tracin_engine=vmap or loop (per-scenario gradient norms).
+    tracin_variant: str = "dot"  # dot | cosine | self
+    tracin_loss: str = "total"  # total | planning | prediction | planning-l2
     # Closed loop (synthetic stores only): each finished run is also driven in the simulator
     closed_loop: bool = False
     closed_loop_limit: int = 16  # validation scenarios (0 = all)
@@ -171,9 +177,15 @@ def load_grid_config(preset: str = "tiny", overrides: list[str] | None = None) -
         except ValueError as e:
             raise GridError(str(e)) from None
     choices = (("backend", BACKENDS), ("tracin_checkpoints", TRACIN_CHECKPOINTS), ("mechanism", MECHANISMS))
+    from gradcurriculum.valuation.tracin import LOSSES, VARIANTS
+
+    choices += (("tracin_variant", tuple(VARIANTS)), ("tracin_loss", tuple(LOSSES)))
     for key, allowed in choices:
         if getattr(cfg, key) not in allowed:
             raise ConfigError(f"key {key!r}: {getattr(cfg, key)!r} is not one of {allowed}")
+    if cfg.tracin_variant != "dot" and cfg.tracin_engine == "jvp":
+        raise ConfigError(f"key 'tracin_variant': {cfg.tracin_variant!r} needs per-scenario gradient norms, which "
+                          "the jvp engine cannot give; add tracin_engine=vmap (or loop)")
     ranges = [("max_parallel", cfg.max_parallel >= 0, ">= 0"), ("threads_per_run", cfg.threads_per_run >= 1, ">= 1"),
               ("e_warm", cfg.e_warm >= 0, ">= 0"), ("e_ramp", cfg.e_ramp > cfg.e_warm, f"> e_warm ({cfg.e_warm})"),
               ("w_max", cfg.w_max >= 1, ">= 1"), ("spl_start_fraction", 0 < cfg.spl_start_fraction <= 1, "in (0, 1]"),
@@ -496,7 +508,7 @@ def tracin_checkpoint_files(cfg: GridConfig, ckpt: Path) -> list[Path]:
         raise GridError(f"key 'tracin_checkpoints': {cfg.tracin_checkpoints!r} needs the reference run's epoch "
                         f"checkpoints (epoch=EE.ckpt) in {folder}, and there are none; "
                         "tracin_checkpoints=best scores the given checkpoint itself")
-    return epochs[-1:] if cfg.tracin_checkpoints == "final" else epochs
+    return {"final": epochs[-1:], "first": epochs[:1]}.get(cfg.tracin_checkpoints, epochs)
 
 
 def compute_scores(cfg: GridConfig, need: set[str], ckpt: Path | None) -> dict[str, str]:
@@ -524,7 +536,8 @@ def compute_scores(cfg: GridConfig, need: set[str], ckpt: Path | None) -> dict[s
     if "tracin" in need and not reuse("tracin"):
         # final / best: one checkpoint, eta = 1 (final is the paper's setting); all: TracInCP, eta_t = lr_t
         table = score_tracin(store, ckpts, engine=cfg.tracin_engine, params=cfg.tracin_params,
-                             weighting="lr" if cfg.tracin_checkpoints == "all" else "uniform", progress=cfg.progress)
+                             weighting="lr" if cfg.tracin_checkpoints == "all" else "uniform", progress=cfg.progress,
+                             variant=cfg.tracin_variant, loss=cfg.tracin_loss)
         table.meta["tracin_checkpoints"] = cfg.tracin_checkpoints
         write_scores(table, files["tracin"])
     if "loss" in need and not reuse("loss"):
