@@ -57,6 +57,9 @@ class TrainConfig:
     plan_loss_weight: float = 1.0  # multiplies the planning terms of the training loss (paper: 1)
     fused_optimizer: bool = True  # AdamW's fused kernel (32-true only): the same update, its step 4-7x faster on a CPU
     grad_clip: float = 5.0  # gradient-norm clip (0 = off)
+    ema_decay: float = 0.0  # 0 = off (paper); else validation, checkpoints and scoring use an exponential
+    #   moving average of the weights, updated after every optimizer step with this decay (Lightning's
+    #   WeightAveraging): a horizon of about 1 / (1 - decay) steps that smooths the last steps' noise
     # --- per-scenario weights
     weighting: str = "loss"  # loss: w_i multiplies scenario i's loss | sampling: draw scenarios ~ w
     # --- numerics and hardware
@@ -170,6 +173,7 @@ def validate_config(cfg: TrainConfig) -> None:
         ("min_lr_ratio", 0 <= cfg.min_lr_ratio <= 1, f"must be in [0, 1], got {cfg.min_lr_ratio}"),
         ("plan_loss_weight", cfg.plan_loss_weight > 0, f"must be > 0, got {cfg.plan_loss_weight}"),
         ("grad_clip", cfg.grad_clip >= 0, f"must be >= 0, got {cfg.grad_clip}"),
+        ("ema_decay", 0 <= cfg.ema_decay < 1, f"must be in [0, 1), got {cfg.ema_decay}"),
         ("num_workers", cfg.num_workers >= 0, f"must be >= 0, got {cfg.num_workers}"),
         ("max_nonfinite_steps", cfg.max_nonfinite_steps >= 0, f"must be >= 0, got {cfg.max_nonfinite_steps}"),
     ]

@@ -14,7 +14,9 @@ from gradcurriculum.planner.baselines import (
     constant_velocity_plan,
     fit_ridge,
     fit_ridge_on_split,
+    neighbor_constant_acceleration,
     neighbor_constant_velocity,
+    prediction_function,
 )
 from gradcurriculum.planner.metrics import per_scenario_metrics
 from gradcurriculum.planner.testing import random_batch
@@ -106,6 +108,27 @@ def test_neighbour_constant_velocity_is_p_plus_v_t():
     assert pred.shape == (1, 10, 80, 2)
     np.testing.assert_allclose(pred[0, 2], np.stack([20 + 4 * T_S, -3 + 1 * T_S], -1), atol=1e-6)
     np.testing.assert_allclose(pred[0, 0], 0.0)  # an empty slot (masked by the metrics)
+
+
+def test_neighbour_constant_acceleration_brakes_to_a_stop_along_its_velocity():
+    arrays = ego_scene()
+    arrays["neighbors_past_valid"][0, :3] = True
+    # Slot 1: heading 3-4-5 diagonal, 10 m/s now and 11 m/s 0.5 s before: -2 m/s^2, stops after 5 s, 25 m on.
+    arrays["neighbors_past"][0, 1, :, :5] = (4.0, 2.0, 0.0, 11 * 0.6, 11 * 0.8)
+    arrays["neighbors_past"][0, 1, -1, :5] = (4.0, 2.0, 0.0, 10 * 0.6, 10 * 0.8)
+    # Slot 2: speeding up from 4 to 5 m/s over the window: +2 m/s^2, s = 5 t + t^2.
+    arrays["neighbors_past"][0, 2, :, :5] = (0.0, -3.0, 0.0, 4.0, 0.0)
+    arrays["neighbors_past"][0, 2, -1, :5] = (0.0, -3.0, 0.0, 5.0, 0.0)
+    pred = neighbor_constant_acceleration(arrays)
+    assert pred.shape == (1, 10, 80, 2)
+    s1 = np.where(T_S < 5.0, 10 * T_S - T_S**2, 25.0)  # (T,) [m] path length of slot 1
+    np.testing.assert_allclose(pred[0, 1], np.stack([4 + 0.6 * s1, 2 + 0.8 * s1], -1), atol=1e-6)
+    np.testing.assert_allclose(pred[0, 2], np.stack([5 * T_S + T_S**2, np.full(80, -3.0)], -1), atol=1e-6)
+    # Without the frame 0.5 s before, it is constant velocity.
+    arrays["neighbors_past_valid"][0, 1, -6] = False
+    np.testing.assert_allclose(neighbor_constant_acceleration(arrays)[0, 1], neighbor_constant_velocity(arrays)[0, 1])
+    assert prediction_function("constant_acceleration") is neighbor_constant_acceleration
+    assert prediction_function("ridge") is prediction_function("constant_velocity") is neighbor_constant_velocity
 
 
 def test_metric_code_on_a_baseline_output_gives_the_hand_computed_errors():

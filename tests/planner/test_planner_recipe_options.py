@@ -21,7 +21,8 @@ from gradcurriculum.training.module import cosine_factor
 def test_paper_preset_and_grid_leave_every_recipe_option_off():
     defaults = PlannerConfig()
     paper = PRESETS["paper"]
-    for name in ("input_normalization", "prediction_anchor", "curvature_output_scale", "accel_output_scale"):
+    for name in ("input_normalization", "prediction_anchor", "plan_anchor", "curvature_output_scale",
+                 "accel_output_scale"):
         assert getattr(paper, name) == getattr(defaults, name)
     assert (paper.input_normalization, paper.prediction_anchor) == (False, "position")
     assert paper.curvature_output_scale == 1.0 and paper.dropout == 0.1
@@ -35,7 +36,8 @@ def test_learning_recipe_parses_for_the_cpu_presets():
     for preset in ("demo", "cpu"):
         cfg = load_config("paper", [*GRID_PRESETS[preset]["train"], "data=d", "out=o"])
         assert cfg.lr_schedule == "cosine" and cfg.plan_loss_weight == 3.0
-        assert cfg.planner_overrides["prediction_anchor"] == "constant_velocity"
+        assert cfg.planner_overrides["prediction_anchor"] == "constant_acceleration"
+        assert cfg.planner_overrides["plan_anchor"] == "constant_acceleration"
 
 
 def test_input_normalization_divides_each_channel_by_its_documented_scale():
@@ -144,3 +146,68 @@ def test_prediction_output_scale_is_the_unit_of_the_mean_offsets():
         raw.trajectory[-1].bias.mul_(unit)
     content, anchor = torch.randn(2, 3, base.modes, base.d_model), torch.randn(2, 3, base.horizon, 2)
     torch.testing.assert_close(scaled(content, anchor)[0], raw(content, anchor)[0])
+
+
+def test_plan_anchor_starts_the_plan_at_the_present_acceleration_and_curvature(batch):
+    import numpy as np
+
+    from gradcurriculum.planner.planning_head import MAX_ACCEL_MPS2, MAX_CURVATURE_PER_M
+
+    # Ego pasts with known motion: heading turning at 0.2 rad/s, 5 m/s, longitudinal acceleration
+    # -1.5 m/s^2 now, except scenario 3 (at 0.5 m/s, so its curvature is over the 1 m/s floor).
+    ego = batch.ego_past.clone()
+    t = DT_S * torch.arange(NUM_PAST)  # (Tp,)
+    ego[..., 2] = 0.2 * (t - t[-1])  # heading [rad], 0 now
+    ego[..., 3], ego[..., 5] = 5.0, -1.5
+    ego[3, :, 3] = 0.5
+    batch = dataclasses.replace(batch, ego_past=ego)
+    torch.manual_seed(0)
+    model = build_model("tiny", plan_anchor="constant_acceleration", dropout=0.0).eval()
+    torch.nn.init.zeros_(model.planning_head.controls[-1].weight)  # the MLP's own offsets are then zero
+    with torch.no_grad():
+        out = model(batch)
+    expected = torch.tensor([[-1.5, 0.2 / 5.0]] * 3 + [[-1.5, 0.2 / 1.0]])  # (B, 2) accel, curvature
+    for k in range(model.config.horizon):
+        torch.testing.assert_close(out.controls[:, k], expected, rtol=1e-5, atol=1e-6)
+    # Rolled out: braking from 5 m/s at 1.5 m/s^2 stops after 3.33 s and stays; the heading turns by
+    # curvature x distance (semi-implicit Euler: speed after each step's acceleration).
+    speed = np.maximum(5.0 - 1.5 * DT_S * np.arange(1, model.config.horizon + 1), 0.0)
+    heading = np.cumsum(0.04 * speed * DT_S)
+    x = np.cumsum(speed * np.cos(heading) * DT_S)
+    np.testing.assert_allclose(out.plan[0, :, 2].numpy(), heading, atol=1e-5)
+    np.testing.assert_allclose(out.plan[0, :, 0].numpy(), x, atol=1e-4)
+    xy = torch.cat([torch.zeros(1, 2), out.plan[0, :, :2]])  # (T + 1, 2), from the origin
+    assert xy.diff(dim=0).norm(dim=-1).sum() == pytest.approx(25.0 / 3.0, abs=0.3)  # path v0^2 / 2a = 8.33 m
+    # The default (the paper's) leaves the controls absolute: the same zeroed MLP plans constant velocity.
+    plain = build_model("tiny", dropout=0.0).eval()
+    torch.nn.init.zeros_(plain.planning_head.controls[-1].weight)
+    with torch.no_grad():
+        assert plain(batch).controls.abs().max() == 0.0
+    assert (PRESETS["paper"].plan_anchor, MAX_ACCEL_MPS2, MAX_CURVATURE_PER_M) == ("zero", 5.0, 0.5)
+
+
+def test_plan_anchor_stays_within_the_control_limits():
+    from gradcurriculum.planner.planning_head import anchor_controls
+
+    state = torch.tensor([[0.0, 0.0, 0.0, 10.0, 9.0, 0.1], [0.0, 0.0, 0.0, 0.0, -7.0, 1.0]])  # (B, 6)
+    torch.testing.assert_close(anchor_controls(state)[:, 0], torch.tensor([[5.0, 0.01], [-5.0, 0.5]]))
+    with pytest.raises(ValueError, match="plan_anchor"):
+        build_model("tiny", plan_anchor="ridge")
+
+
+def test_constant_acceleration_anchor_starts_every_mode_where_the_baseline_predicts(batch):
+    from gradcurriculum.planner.baselines import neighbor_constant_acceleration
+
+    torch.manual_seed(0)
+    model = build_model("tiny", prediction_anchor="constant_acceleration").eval()
+    for head in [model.decoder.level0.head, *(lv.head for lv in model.decoder.levels)]:
+        torch.nn.init.zeros_(head.trajectory[-1].weight)
+    with torch.no_grad():
+        out = model(batch)
+    n = model.config.num_predicted
+    arrays = {"neighbors_past": batch.neighbors_past.numpy(), "neighbors_past_valid": batch.neighbors_past_valid.numpy()}
+    expected = torch.from_numpy(neighbor_constant_acceleration(arrays, n)).float()  # (B, n, T, 2)
+    valid = batch.neighbors_valid[:, :n]
+    for trajectories in out.trajectories:
+        for m in range(model.config.modes):
+            torch.testing.assert_close(trajectories[:, 1:, m, :, :2][valid], expected[valid], rtol=1e-5, atol=1e-4)

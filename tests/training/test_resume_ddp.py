@@ -55,8 +55,8 @@ def run_and_kill(overrides: list[str], run_dir: Path, after: str, delay_s: float
     assert not (run_dir / "DONE").exists(), "the run finished before the kill; nothing was tested"
 
 
-def check_resume(store_dir, tmp_path, after, delay_s):
-    extra = ("epochs=4", "batch_size=2")
+def check_resume(store_dir, tmp_path, after, delay_s, *options):
+    extra = ("epochs=4", "batch_size=2", *options)
     ref = train(load_config("paper", tiny_overrides(store_dir, tmp_path / "ref", *extra)))
     killed = tmp_path / "killed"
     overrides = tiny_overrides(store_dir, killed, *extra)
@@ -74,6 +74,12 @@ def check_resume(store_dir, tmp_path, after, delay_s):
 
 def test_resume_after_kill_equals_uninterrupted_run(store_dir, tmp_path):
     check_resume(store_dir, tmp_path, "checkpoints/epoch=01.ckpt", 0.05)
+
+
+def test_resume_with_weight_averaging_equals_uninterrupted_run(store_dir, tmp_path):
+    # The average and its step count travel in the full checkpoint; a resume that lost them would
+    # restart the average from the live weights and end elsewhere.
+    check_resume(store_dir, tmp_path, "checkpoints/epoch=02.ckpt", 0.05, "ema_decay=0.9")
 
 
 @pytest.mark.slow

@@ -82,6 +82,52 @@ def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, 
     assert_same_state(final_state(cfg.out and tmp_path / "run", 2), model.state_dict(), atol=1e-6)
 
 
+def test_ema_decay_checkpoints_hold_the_exponential_average_of_the_plain_loop(make_cfg, store_dir, tmp_path):
+    decay = 0.8
+    cfg = make_cfg(f"ema_decay={decay}")
+    result = train(cfg)
+
+    store = ScenarioStore(store_dir)
+    rows = store.rows("train")
+    import lightning as L
+    L.seed_everything(cfg.seed, verbose=False)
+    model = build_model(planner_config(cfg))
+    fused = (cfg.fused_optimizer and cfg.precision == "32-true") or None
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)
+    average = None
+    for epoch in (1, 2):
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr * lr_factor(cfg, epoch - 1)
+        torch.manual_seed(torch_seed(cfg.seed, epoch))
+        model.train()
+        order = rows[epoch_order(len(rows), cfg.seed, epoch)]
+        for i in range(0, len(order), cfg.batch_size):
+            batch = store.batch(order[i : i + cfg.batch_size])
+            loss = per_scenario_loss(model(batch), batch).total.mean()
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+            opt.step()
+            live = {k: v.detach().clone() for k, v in model.state_dict().items()}
+            # The first update copies the weights; later ones move the average by (1 - decay).
+            average = live if average is None else {k: decay * average[k] + (1 - decay) * live[k] for k in live}
+    assert_same_state(final_state(tmp_path / "run", 2), average, atol=1e-6)
+    # The live weights differ from the average (else the comparison above could not fail).
+    live_ckpt = read_checkpoint(tmp_path / "run" / "checkpoints" / "epoch=02.ckpt")["current_model_state"]
+    assert_same_state({k.removeprefix("model."): v for k, v in live_ckpt.items()}, model.state_dict(), atol=1e-6)
+    assert max((average[k] - model.state_dict()[k]).abs().max() for k in average) > 1e-4
+    # Validation measured the average: evaluating it again gives the recorded loss.
+    avg_model = build_model(planner_config(cfg))
+    avg_model.load_state_dict(average)
+    avg_model.eval()
+    with torch.no_grad():
+        val = store.batch(store.rows("val"))
+        assert per_scenario_loss(avg_model(val), val).total.mean().item() == pytest.approx(
+            result.final["val_loss"], rel=1e-5)
+    # Only the newest checkpoint keeps the live weights (for a resume); older ones are the average alone.
+    assert "current_model_state" not in read_checkpoint(tmp_path / "run" / "checkpoints" / "epoch=01.ckpt")
+
+
 def test_zero_weight_scenario_does_not_influence_training(store_dir, tmp_path, make_cfg):
     # A second store, identical except that train scenario 0's futures are moved 30 m.
     items = make_items(12, seed=1) + make_items(4, seed=2, split="val")

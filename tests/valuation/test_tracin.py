@@ -47,6 +47,26 @@ def test_fast_engines_match_loop_cpu_preset(vstore, engine):
     assert rel_err(got, ref) <= AGREE_REL
 
 
+@pytest.mark.parametrize("engine", ["jvp", "vmap"])
+def test_fast_engines_match_loop_with_the_recipe_network_options(vstore, engine):
+    # The demo's planner: normalised inputs, output units, and plan and prediction anchored at
+    # constant acceleration (data-only offsets, which forward-mode AD and vmap must pass through).
+    from gradcurriculum.experiments.grid import LEARNING_RECIPE
+    from gradcurriculum.planner.model import build_model
+
+    options = {o.split("=")[0].removeprefix("planner_overrides."): o.split("=")[1]
+               for o in LEARNING_RECIPE if o.startswith("planner_overrides.")}
+    assert options["plan_anchor"] == "constant_acceleration"
+    kwargs = {k: (v == "true" if v in ("true", "false") else float(v) if k.endswith("scale") or k == "dropout" else v)
+              for k, v in options.items()}
+    torch.manual_seed(0)
+    model = build_model("tiny", **kwargs).eval()
+    rows, val = vstore.rows("train")[:4], vstore.rows("val")
+    ref, _ = tracin_at_checkpoint(model, vstore, rows, val, "loop", progress=False)
+    got, _ = tracin_at_checkpoint(model, vstore, rows, val, engine, batch_size=4, progress=False)
+    assert rel_err(got, ref) <= AGREE_REL
+
+
 def test_head_subset_is_labelled_and_matches_loop(vstore, ckpts):
     a = score_tracin(vstore, ckpts[:1], engine="jvp", params="head", progress=False)
     b = score_tracin(vstore, ckpts[:1], engine="loop", params="head", progress=False)

@@ -28,14 +28,17 @@ import numpy as np
 import torch
 
 from gradcurriculum.scenario.contract import DT_S, NUM_FUTURE, NUM_PAST, NUM_PREDICTED
-from gradcurriculum.scenario.features import wrap_angle
+from gradcurriculum.scenario.features import (
+    ACCEL_WINDOW,
+    MAX_ACCEL_MPS2,
+    constant_acceleration_path,
+    present_yaw_rate,
+    wrap_angle,
+)
 
 Arrays = Mapping[str, np.ndarray]  # contract field name -> (B, ...) array
 
 STEPS_S = DT_S * np.arange(1, NUM_FUTURE + 1)  # (T,) [s] time of each future step
-MAX_ACCEL_MPS2 = 5.0  # [m/s^2] clip of the measured acceleration (noisy on recorded data)
-MAX_YAW_RATE_RPS = 1.0  # [rad/s] clip of the measured yaw rate
-YAW_RATE_WINDOW = 5  # past frames the yaw rate is averaged over (0.5 s)
 MIN_MOVING_SPEED_MPS = 0.1  # below this the constant-velocity heading is the present heading
 
 
@@ -55,13 +58,6 @@ def constant_velocity_plan(arrays: Arrays) -> np.ndarray:
     return out
 
 
-def present_yaw_rate(ego_past: np.ndarray) -> np.ndarray:
-    """(B,) [rad/s] mean yaw rate over the last ``YAW_RATE_WINDOW`` past frames, clipped."""
-    h = np.asarray(ego_past[..., 2], dtype=np.float64)  # (B, Tp) headings in the present frame
-    rate = wrap_angle(h[:, -1] - h[:, -1 - YAW_RATE_WINDOW]) / (YAW_RATE_WINDOW * DT_S)
-    return np.clip(rate, -MAX_YAW_RATE_RPS, MAX_YAW_RATE_RPS)
-
-
 def constant_acceleration_plan(arrays: Arrays) -> np.ndarray:
     """(B, T, 3): present speed, longitudinal acceleration and yaw rate held until the car stops.
 
@@ -75,7 +71,7 @@ def constant_acceleration_plan(arrays: Arrays) -> np.ndarray:
     now = ego_past[:, NUM_PAST - 1]  # (B, 7)
     speed0 = np.hypot(now[:, 3], now[:, 4])  # (B,) [m/s]
     accel = np.clip(now[:, 5], -MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,) longitudinal [m/s^2]
-    omega = present_yaw_rate(ego_past)  # (B,) [rad/s]
+    omega = present_yaw_rate(ego_past[..., 2])  # (B,) [rad/s]
     stop_s = np.full(len(now), np.inf)  # (B,) [s] when the speed reaches 0
     braking = accel < 0
     stop_s[braking] = speed0[braking] / -accel[braking]
@@ -104,6 +100,17 @@ def neighbor_constant_velocity(arrays: Arrays, num_predicted: int = NUM_PREDICTE
     return xy[:, :, None, :] + v[:, :, None, :] * STEPS_S[None, None, :, None]  # (B, n, T, 2)
 
 
+def neighbor_constant_acceleration(arrays: Arrays, num_predicted: int = NUM_PREDICTED) -> np.ndarray:
+    """(B, n, T, 2) [m]: each neighbour on along its present velocity at its present along-track
+    acceleration (measured over the last 0.5 s; 0 where that frame is unobserved), stopping at 0 m/s."""
+    past = np.asarray(arrays["neighbors_past"][:, :num_predicted], dtype=np.float64)  # (B, n, Tp, 11)
+    before = -1 - ACCEL_WINDOW
+    observed = np.asarray(arrays["neighbors_past_valid"][:, :num_predicted, before], dtype=bool)  # (B, n)
+    v_now = past[:, :, -1, 3:5]
+    v_before = np.where(observed[..., None], past[:, :, before, 3:5], v_now)  # (B, n, 2)
+    return constant_acceleration_path(past[:, :, -1, 0:2], v_now, v_before, STEPS_S)  # (B, n, T, 2)
+
+
 # --- the ridge regression ------------------------------------------------------------------------
 
 ROUTE_LANES_USED, ROUTE_POINT_STRIDE = 3, 5  # the first 3 route lanes, every 5th of their 50 points
@@ -130,7 +137,7 @@ def ridge_features(arrays: Arrays) -> np.ndarray:
     lights = lanes[:, :, 0, 3:7] * lanes_valid[:, :, :1]  # (B, 40, 4) one-hot of the whole lane (first point)
     now = ego_past[:, -1]
     speed = np.hypot(now[:, 3], now[:, 4])
-    scalars = np.stack([speed, speed**2, now[:, 5], present_yaw_rate(ego_past)], axis=-1)  # (B, 4)
+    scalars = np.stack([speed, speed**2, now[:, 5], present_yaw_rate(ego_past[..., 2])], axis=-1)  # (B, 4)
     parts = [ego_past.reshape(B, -1), route.reshape(B, -1), route_valid.reshape(B, -1), nb_now.reshape(B, -1),
              nb_valid.reshape(B, -1), lights.reshape(B, -1), scalars]
     return np.concatenate([p.astype(np.float64) for p in parts], axis=1)
@@ -335,7 +342,8 @@ class BaselineSpec:
 BASELINES: dict[str, BaselineSpec] = {
     "constant_velocity": BaselineSpec("constant_velocity", "present velocity held for 8 s (straight line)"),
     "constant_acceleration": BaselineSpec(
-        "constant_acceleration", "present speed, acceleration and yaw rate held (unicycle)"),
+        "constant_acceleration", "present speed, acceleration and yaw rate held (unicycle); neighbours: "
+        "present along-track acceleration held, stopping at 0 m/s"),
     "ridge": BaselineSpec(
         "ridge", "ridge regression of the residual over constant velocity, lambda by 5-fold CV on train"),
 }
@@ -353,13 +361,20 @@ def plan_function(name: str, ridge: RidgeModel | None = None) -> Callable[[Array
     raise KeyError(f"unknown baseline {name!r}; known: {sorted(BASELINES)}")
 
 
-def baseline_output(arrays: Arrays, plan: np.ndarray, num_predicted: int = NUM_PREDICTED):
-    """A one-mode ``PlannerOutput`` (ego = the plan, neighbours = constant velocity) for the metric code."""
+def prediction_function(name: str) -> Callable[[Arrays, int], np.ndarray]:
+    """How a baseline predicts the neighbours: constant acceleration for ``constant_acceleration``,
+    constant velocity for the others (the ridge regresses only the ego's plan)."""
+    return neighbor_constant_acceleration if name == "constant_acceleration" else neighbor_constant_velocity
+
+
+def baseline_output(arrays: Arrays, plan: np.ndarray, num_predicted: int = NUM_PREDICTED,
+                    neighbors: Callable[[Arrays, int], np.ndarray] = neighbor_constant_velocity):
+    """A one-mode ``PlannerOutput`` (ego = the plan, neighbours = ``neighbors``) for the metric code."""
     from gradcurriculum.planner.model import PlannerOutput
 
     B = len(plan)
     ego = torch.from_numpy(plan[:, None, :, :2])  # (B, 1, T, 2)
-    others = torch.from_numpy(neighbor_constant_velocity(arrays, num_predicted))  # (B, n, T, 2)
+    others = torch.from_numpy(neighbors(arrays, num_predicted))  # (B, n, T, 2)
     xy = torch.cat([ego, others], dim=1)  # (B, A, T, 2)
     traj = torch.cat([xy, torch.zeros_like(xy)], dim=-1)[:, :, None]  # (B, A, 1, T, 4): one mode, log sigma 0
     scores = torch.zeros(traj.shape[:3], dtype=traj.dtype)  # (B, A, 1)

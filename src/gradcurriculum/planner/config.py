@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
 
-PREDICTION_ANCHORS = ("position", "constant_velocity")
+PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration")
+PLAN_ANCHORS = ("zero", "constant_acceleration")
 SPEED_FLOORS = ("clamp", "straight_through")  # planning_head.unicycle_rollout: how the floor at 0 m/s differentiates
 
 
@@ -45,7 +46,11 @@ class PlannerConfig:
     accel_output_scale: float = 1.0  # acceleration [m/s^2] per unit of the planning MLP's output
     prediction_output_scale: float = 1.0  # metres per unit of the Gaussian head's mean offsets (1 = raw, paper)
     prediction_anchor: str = "position"  # position: modes regress offsets from the present position |
-    #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t)
+    #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t) |
+    #   constant_acceleration: from its present along-track acceleration held, stopping at 0 m/s
+    plan_anchor: str = "zero"  # zero: the planning MLP's controls are absolute (paper) | constant_acceleration:
+    #   offsets from the ego's present acceleration and curvature (yaw rate / speed), so an untrained head
+    #   plans about constant acceleration and yaw rate and the network learns the residual
     speed_floor: str = "clamp"  # SPEED_FLOORS: clamp (paper: no gradient below 0 m/s) |
     #   straight_through (the same plans; the gradient passes the floor, so a plan stuck at standstill has one)
 
@@ -61,6 +66,8 @@ class PlannerConfig:
             raise ValueError("curvature_output_scale, accel_output_scale and prediction_output_scale must be > 0")
         if self.prediction_anchor not in PREDICTION_ANCHORS:
             raise ValueError(f"prediction_anchor must be one of {PREDICTION_ANCHORS}, got {self.prediction_anchor!r}")
+        if self.plan_anchor not in PLAN_ANCHORS:
+            raise ValueError(f"plan_anchor must be one of {PLAN_ANCHORS}, got {self.plan_anchor!r}")
         if self.speed_floor not in SPEED_FLOORS:
             raise ValueError(f"speed_floor must be one of {SPEED_FLOORS}, got {self.speed_floor!r}")
         if not 0.0 <= self.dropout < 1.0:

@@ -20,6 +20,7 @@ from gradcurriculum.planner.config import PlannerConfig
 from gradcurriculum.planner.encoders import SceneEncoding
 from gradcurriculum.planner.layers import CrossAttentionBlock, SelfAttentionBlock, mlp
 from gradcurriculum.scenario.contract import DT_S
+from gradcurriculum.scenario.features import constant_acceleration_path
 
 
 @dataclass
@@ -45,7 +46,7 @@ class GaussianHead(nn.Module):
         self.register_buffer("output_scale", torch.tensor([cfg.prediction_output_scale] * 2 + [1.0, 1.0]),
                              persistent=False)
         self.scaled = cfg.prediction_output_scale != 1.0
-        if cfg.prediction_anchor == "constant_velocity":
+        if cfg.prediction_anchor != "position":
             # Start every mode at the anchor (as the planning head starts near constant velocity):
             # random offsets of the default init put the top-scored mode metres off the anchor.
             # Not exactly zero, so the modes still differ and each learns its own residual.
@@ -70,12 +71,16 @@ def prediction_anchor(scene: SceneEncoding, num_agents: int, horizon: int, kind:
 
     ``position``: the present position at every step (the paper). ``constant_velocity``: the
     present position + v t, so an untrained head already predicts constant velocity and the
-    network learns the residual.
+    network learns the residual. ``constant_acceleration``: on along the present velocity at the
+    present along-track acceleration, stopping at 0 m/s (``scenario.features.constant_acceleration_path``).
     """
     xy = scene.agent_xy[:, :num_agents, None, :]  # (B, A, 1, 2)
     if kind == "position":
         return xy.expand(-1, -1, horizon, -1)
     t = DT_S * torch.arange(1, horizon + 1, device=xy.device, dtype=xy.dtype)  # (T,) [s]
+    if kind == "constant_acceleration":
+        return constant_acceleration_path(xy[:, :, 0], scene.agent_velocity[:, :num_agents],
+                                          scene.agent_velocity_before[:, :num_agents], t)  # (B, A, T, 2)
     return xy + scene.agent_velocity[:, :num_agents, None, :] * t[:, None]  # (B, A, T, 2)
 
 

@@ -17,6 +17,7 @@ from torch import nn
 from gradcurriculum.planner.config import PlannerConfig
 from gradcurriculum.planner.layers import SelfAttentionBlock, mlp
 from gradcurriculum.scenario.batch import ScenarioBatch
+from gradcurriculum.scenario.features import ACCEL_WINDOW, present_yaw_rate
 from gradcurriculum.scenario.contract import (
     CROSSWALK_POINTS,
     EGO_PAST_CHANNELS,
@@ -46,7 +47,9 @@ class SceneEncoding:
     agent_xy: torch.Tensor  # (B, 1 + N, 2) present position of the ego and every neighbour slot [m]
     agent_valid: torch.Tensor  # (B, 1 + N) bool, the ego is always valid
     agent_velocity: torch.Tensor  # (B, 1 + N, 2) present vx, vy [m/s] in the ego frame
-    ego_state: torch.Tensor  # (B, 4) present ego x [m], y [m], heading [rad], speed [m/s]
+    agent_velocity_before: torch.Tensor  # (B, 1 + N, 2) vx, vy ACCEL_WINDOW frames earlier (present if unobserved)
+    ego_state: torch.Tensor  # (B, 6) present ego x [m], y [m], heading [rad], speed [m/s],
+    #   longitudinal acceleration [m/s^2], yaw rate [rad/s] (over the last 0.5 s)
     route_lanes: torch.Tensor  # (B, R, P, 3) raw route polylines, padded points zeroed
     route_valid: torch.Tensor  # (B, R, P) bool
 
@@ -190,10 +193,15 @@ class SceneEncoder(nn.Module):
 
         present = torch.cat([ego[:, None, -1, :2], neighbors[:, :, -1, :2]], dim=1)  # (B, 1 + N, 2)
         velocity = torch.cat([ego[:, None, -1, 3:5], neighbors[:, :, -1, 3:5]], dim=1)  # (B, 1 + N, 2)
-        ego_state = ego[:, -1, :4]  # (B, 4) x, y, heading, vx: the speed is the body-frame vx
+        before = -1 - ACCEL_WINDOW
+        velocity_before = torch.cat([ego[:, None, before, 3:5], neighbors[:, :, before, 3:5]], dim=1)  # (B, 1 + N, 2)
+        observed = torch.cat([ego_valid, batch.neighbors_past_valid[:, :, before]], dim=1)  # (B, 1 + N)
+        velocity_before = torch.where(observed[..., None], velocity_before, velocity)
+        # (B, 6) x, y, heading, vx (the speed is the body-frame vx), ax, yaw rate
+        ego_state = torch.cat([ego[:, -1, :4], ego[:, -1, 5:6], present_yaw_rate(ego[..., 2])[:, None]], dim=-1)
         route_valid = batch.route_lanes_valid
         route = torch.where(route_valid[..., None], batch.route_lanes.to(dtype), 0.0)  # (B, R, P, 3)
-        return SceneEncoding(x, valid, present, agent_valid, velocity, ego_state, route, route_valid)
+        return SceneEncoding(x, valid, present, agent_valid, velocity, velocity_before, ego_state, route, route_valid)
 
     def forward(self, batch: ScenarioBatch) -> SceneEncoding:
         ego, neighbors = self.agent_histories(batch)

@@ -19,12 +19,28 @@ from gradcurriculum.scenario.contract import DT_S, POLYLINE_CHANNELS, ROUTE_LANE
 
 MAX_ACCEL_MPS2 = 5.0  # [m/s^2] |acceleration| limit
 MAX_CURVATURE_PER_M = 0.5  # [1/m] |curvature| limit
+# plan_anchor=constant_acceleration turns the present yaw rate into a curvature over at least this
+# speed, so a car creeping at 0.1 m/s with a noisy heading does not anchor at the curvature limit.
+ANCHOR_MIN_SPEED_MPS = 1.0
 # How the speed floor at 0 differentiates (PlannerConfig.speed_floor, config.SPEED_FLOORS); both give the same plan.
 #   clamp: the paper's max(0, v); no gradient where v < 0, so a plan stuck at standstill passes none
 #     (on the demo store 9-11 % of the training scenarios: benchmarks/known_answer_detection.py).
 #   straight_through: the same value, with the gradient of v everywhere (v + (max(0, v) - v).detach()).
 #     Measured there, it does not rescue TracIn's detection of swapped futures (dot on the planning loss
 #     0.54 -> 0.50 AUC; self-influence 0.64 -> 0.70), so the paper's clamp stays the default.
+
+
+def anchor_controls(ego_state: torch.Tensor) -> torch.Tensor:
+    """(B, 1, 2) the present (acceleration [m/s^2], curvature [1/m]) from ego_state (B, 6), within the limits.
+
+    The curvature is the yaw rate over the speed (at least ``ANCHOR_MIN_SPEED_MPS``); held for the
+    whole horizon and rolled out, it is about the constant-acceleration baseline's plan (that one
+    holds the yaw rate, this the curvature, so they part where the speed changes).
+    """
+    accel = ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
+    curvature = ego_state[:, 5] / ego_state[:, 3].abs().clamp(min=ANCHOR_MIN_SPEED_MPS)  # (B,)
+    curvature = curvature.clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)
+    return torch.stack([accel, curvature], dim=-1)[:, None]  # (B, 1, 2), broadcast over the horizon
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -35,16 +51,16 @@ def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
 def unicycle_rollout(
     controls: torch.Tensor, state: torch.Tensor, dt: float = DT_S, speed_floor: str = "clamp"
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Integrate controls (B, T, 2) = (acceleration [m/s^2], curvature [1/m]) from state (B, 4).
+    """Integrate controls (B, T, 2) = (acceleration [m/s^2], curvature [1/m]) from state (B, >= 4).
 
-    state = present x [m], y [m], yaw [rad], speed [m/s]. Semi-implicit Euler, as the release:
+    state = present x [m], y [m], yaw [rad], speed [m/s] (further columns are ignored). Semi-implicit Euler, as the release:
     speed_t = max(0, v0 + sum_{s<=t} a_s dt), yaw_t = yaw0 + sum kappa_s v_s dt, then positions
     from speed_t and yaw_t. Returns the plan (B, T, 3) x, y [m], yaw [rad] wrapped to [-pi, pi),
     and the clipped controls (B, T, 2). ``speed_floor`` (``config.SPEED_FLOORS``) changes only the gradient.
     """
     # Integrate in at least float32: a cumulative sum in bf16 / fp16 drifts by metres over 8 s.
     dtype = torch.promote_types(controls.dtype, torch.float32)
-    controls, state = controls.to(dtype), state.to(dtype)
+    controls, state = controls.to(dtype), state[:, :4].to(dtype)
     accel = controls[..., 0].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B, T)
     curvature = controls[..., 1].clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)  # (B, T)
     speed = state[:, 3:4] + torch.cumsum(accel * dt, dim=-1)  # (B, T) [m/s], before the floor
@@ -87,10 +103,11 @@ class PlanningHead(nn.Module):
         self.register_buffer("output_scale", torch.tensor(scale), persistent=False)
         self.scaled = scale != (1.0, 1.0)
         self.speed_floor = cfg.speed_floor
+        self.anchored = cfg.plan_anchor == "constant_acceleration"
 
     def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                 ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """ego_content (B, M, d), route (B, R, P, 3), route_valid (B, R, P), ego_state (B, 4).
+        """ego_content (B, M, d), route (B, R, P, 3), route_valid (B, R, P), ego_state (B, 6).
 
         Returns plan (B, T, 3) and the clipped controls (B, T, 2).
         """
@@ -102,4 +119,6 @@ class PlanningHead(nn.Module):
         controls = self.controls(pooled).view(-1, self.horizon, 2)  # (B, T, 2)
         if self.scaled:
             controls = controls * self.output_scale.to(controls.dtype)
+        if self.anchored:  # the MLP's outputs are offsets from the present controls
+            controls = controls + anchor_controls(ego_state).to(controls.dtype)
         return unicycle_rollout(controls, ego_state, speed_floor=self.speed_floor)

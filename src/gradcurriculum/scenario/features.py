@@ -31,8 +31,42 @@ from gradcurriculum.scenario.contract import (
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap angles [rad] to [-pi, pi)."""
+    """Wrap angles [rad] to [-pi, pi) (numpy arrays or torch tensors)."""
     return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+MAX_YAW_RATE_RPS = 1.0  # [rad/s] clip of the measured yaw rate
+YAW_RATE_WINDOW = 5  # past frames the present yaw rate is averaged over (0.5 s)
+
+
+MAX_ACCEL_MPS2 = 5.0  # [m/s^2] clip of a measured acceleration (noisy on recorded data)
+ACCEL_WINDOW = 5  # past frames an agent's present acceleration is measured over (0.5 s)
+
+
+def constant_acceleration_path(position, velocity, velocity_before, times):
+    """(..., T, 2) [m] an agent moving on along its present velocity's direction at its present
+    along-track acceleration, stopping at 0 m/s (no reversing); numpy arrays or torch tensors.
+
+    position, velocity (..., 2) [m], [m/s] now; velocity_before (..., 2) [m/s] ``ACCEL_WINDOW`` frames
+    earlier; times (T,) [s] after the present. The acceleration is the change of velocity over that
+    window projected on the present direction, clipped to +-``MAX_ACCEL_MPS2``. An agent standing
+    still stays (its direction is unknown).
+    """
+    speed = ((velocity**2).sum(-1)) ** 0.5  # (...,)
+    direction = velocity / speed.clip(min=1e-6)[..., None]  # (..., 2) unit, or 0 when standing
+    accel = ((velocity - velocity_before) * direction).sum(-1) / (ACCEL_WINDOW * DT_S)  # (...,) along-track
+    accel = accel.clip(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)
+    stop_s = speed / (-accel).clip(min=1e-9)  # (...,) when a braking agent halts; huge when accelerating
+    moving_s = times.clip(max=stop_s[..., None])  # (..., T) time spent moving by each step
+    dist = speed[..., None] * moving_s + 0.5 * accel[..., None] * moving_s**2  # (..., T) [m] along the path
+    return position[..., None, :] + direction[..., None, :] * dist[..., None]
+
+
+def present_yaw_rate(headings):
+    """(...,) [rad/s] mean yaw rate over the last ``YAW_RATE_WINDOW`` frames of headings (..., Tp) [rad],
+    clipped to +-``MAX_YAW_RATE_RPS``; numpy arrays or torch tensors."""
+    rate = wrap_angle(headings[..., -1] - headings[..., -1 - YAW_RATE_WINDOW]) / (YAW_RATE_WINDOW * DT_S)
+    return rate.clip(-MAX_YAW_RATE_RPS, MAX_YAW_RATE_RPS)
 
 
 @dataclass

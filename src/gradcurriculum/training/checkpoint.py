@@ -87,7 +87,10 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return ckpt
 
 
-TRAINING_STATE = ("optimizer_states", "lr_schedulers", "loops", "callbacks")  # only a resume reads these
+# Only a resume reads these. With ema_decay > 0, Lightning's WeightAveraging keeps the live weights in
+# current_model_state and the average's step count in averaging_state; state_dict holds the average.
+TRAINING_STATE = ("optimizer_states", "lr_schedulers", "loops", "callbacks", "current_model_state",
+                  "averaging_state")
 
 
 def is_resumable(ckpt: dict[str, Any]) -> bool:

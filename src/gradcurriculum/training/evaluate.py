@@ -179,6 +179,7 @@ def evaluate_baselines(store: ScenarioStore, split: str = "val", train_split: st
         baseline_output,
         fit_ridge_on_split,
         plan_function,
+        prediction_function,
     )
 
     names = tuple(names or BASELINES)
@@ -202,7 +203,7 @@ def evaluate_baselines(store: ScenarioStore, split: str = "val", train_split: st
         batch = ScenarioBatch.from_numpy(arrays, chunk)
         nan = torch.full((len(chunk),), float("nan"), dtype=torch.float64)  # baselines have no loss
         for n in active:
-            output = baseline_output(arrays, plan_function(n, ridge)(arrays), num_predicted)
+            output = baseline_output(arrays, plan_function(n, ridge)(arrays), num_predicted, prediction_function(n))
             sums[n].update(nan, nan, per_scenario_metrics(output, batch))
     results = {}
     for n in active:

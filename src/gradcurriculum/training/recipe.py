@@ -125,7 +125,7 @@ def train(cfg: TrainConfig, weighting: Weighting | None = None) -> RunResult:
         gradient_clip_algorithm="norm",
         deterministic=cfg.deterministic,
         logger=TensorBoardLogger(str(run_dir), name="tensorboard", version=""),
-        callbacks=[recorder],
+        callbacks=[recorder, *_weight_averaging(cfg)],
         enable_checkpointing=False,  # EpochRecorder writes every epoch and best.ckpt itself
         enable_progress_bar=cfg.progress_bar,
         enable_model_summary=False,
@@ -154,6 +154,17 @@ def train(cfg: TrainConfig, weighting: Weighting | None = None) -> RunResult:
         return result
     return RunResult(run_dir, module.best_epoch, module.best_val_loss, recorder.rows[-1] if recorder.rows else {},
                      recorder.rows, resumed_from=resume[0] if resume else None)
+
+
+def _weight_averaging(cfg: TrainConfig) -> list[L.Callback]:
+    """Lightning's EMA of the weights when ``ema_decay`` > 0: validation, every epoch checkpoint and
+    best.ckpt hold the average (the live weights travel in the checkpoint for a resume)."""
+    if cfg.ema_decay == 0:
+        return []
+    from lightning.pytorch.callbacks import WeightAveraging
+    from torch.optim.swa_utils import get_ema_multi_avg_fn
+
+    return [WeightAveraging(multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay))]
 
 
 def build_module(cfg: TrainConfig, store: ScenarioStore, weighting: Weighting) -> PlannerModule:
