@@ -8,8 +8,8 @@ Each preset trains with ``gradcurriculum.training.train`` and its grid preset's 
 (``experiments.grid.GRID_PRESETS``: ``tiny`` -> the ``demo`` recipe, ``cpu`` -> ``cpu``, ``paper``
 -> ``paper`` at fp32, since fp16 needs a GPU), so the curve is the product's own training,
 one point per epoch. The baselines of the same validation split (constant velocity, constant
-acceleration, ridge fitted on the training split; per-neighbour constant velocity for
-prediction) are drawn as dashed lines. Runs resume or are reused if their directory is DONE.
+acceleration, ridge fitted on the training split; per-neighbour constant velocity and
+constant acceleration for prediction) are drawn as dashed lines. Runs resume or are reused if their directory is DONE.
 Prints a table and writes benchmarks/results/learning.json and learning.png.
 """
 
@@ -23,6 +23,9 @@ from pathlib import Path
 
 RESULTS = Path(__file__).resolve().parent / "results"
 GRID_OF = {"tiny": "demo", "cpu": "cpu", "paper": "paper"}
+# The baselines whose neighbour predictions differ (planner.baselines.prediction_function).
+PREDICTION_BASELINES = {"constant_velocity": "per-neighbour constant velocity",
+                        "constant_acceleration": "per-neighbour constant acceleration"}
 
 
 def parse_pairs(values: list[str]) -> dict[str, str]:
@@ -80,8 +83,8 @@ def figure(curves: dict[str, list[dict]], stores: dict[str, str], baselines: dic
                 if stores[preset] == root:
                     ax.plot([r["scenario_passes"] for r in rows], [r[metric] for r in rows], marker="o", label=preset)
             for (name, m), style in zip(baselines[root].items(), (":", "--", "-."), strict=False):
-                if metric == "plan_ade" or name == "constant_velocity":
-                    shown = name.replace("_", " ") if metric == "plan_ade" else "per-neighbour constant velocity"
+                if metric == "plan_ade" or name in PREDICTION_BASELINES:
+                    shown = name.replace("_", " ") if metric == "plan_ade" else PREDICTION_BASELINES[name]
                     ax.axhline(m[metric], color="grey", ls=style, lw=1, label=f"baseline: {shown}")
             ax.set_xscale("log")
             ax.set_xlabel("training scenario-passes")

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
 
 PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration")
-PLAN_ANCHORS = ("zero", "constant_acceleration")
+PLAN_ANCHORS = ("zero", "acceleration")
 SPEED_FLOORS = ("clamp", "straight_through")  # planning_head.unicycle_rollout: how the floor at 0 m/s differentiates
 
 
@@ -48,9 +48,11 @@ class PlannerConfig:
     prediction_anchor: str = "position"  # position: modes regress offsets from the present position |
     #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t) |
     #   constant_acceleration: from its present along-track acceleration held, stopping at 0 m/s
-    plan_anchor: str = "zero"  # zero: the planning MLP's controls are absolute (paper) | constant_acceleration:
-    #   offsets from the ego's present acceleration and curvature (yaw rate / speed), so an untrained head
-    #   plans about constant acceleration and yaw rate and the network learns the residual
+    plan_anchor: str = "zero"  # zero: the planning MLP's controls are absolute (paper) | acceleration: its
+    #   accelerations are offsets from plan_anchor_gain x the ego's present acceleration, so an untrained
+    #   head plans about that acceleration held instead of constant speed (planning_head.anchor_controls)
+    plan_anchor_gain: float = 0.75  # share of the present acceleration the anchor holds (below 1, so a
+    #   planner driving on its own outputs in closed loop settles instead of integrating its residuals)
     speed_floor: str = "clamp"  # SPEED_FLOORS: clamp (paper: no gradient below 0 m/s) |
     #   straight_through (the same plans; the gradient passes the floor, so a plan stuck at standstill has one)
 
@@ -66,6 +68,8 @@ class PlannerConfig:
             raise ValueError("curvature_output_scale, accel_output_scale and prediction_output_scale must be > 0")
         if self.prediction_anchor not in PREDICTION_ANCHORS:
             raise ValueError(f"prediction_anchor must be one of {PREDICTION_ANCHORS}, got {self.prediction_anchor!r}")
+        if not 0.0 <= self.plan_anchor_gain <= 1.0:
+            raise ValueError(f"plan_anchor_gain must be in [0, 1], got {self.plan_anchor_gain}")
         if self.plan_anchor not in PLAN_ANCHORS:
             raise ValueError(f"plan_anchor must be one of {PLAN_ANCHORS}, got {self.plan_anchor!r}")
         if self.speed_floor not in SPEED_FLOORS:

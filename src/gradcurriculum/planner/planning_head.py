@@ -19,9 +19,6 @@ from gradcurriculum.scenario.contract import DT_S, POLYLINE_CHANNELS, ROUTE_LANE
 
 MAX_ACCEL_MPS2 = 5.0  # [m/s^2] |acceleration| limit
 MAX_CURVATURE_PER_M = 0.5  # [1/m] |curvature| limit
-# plan_anchor=constant_acceleration turns the present yaw rate into a curvature over at least this
-# speed, so a car creeping at 0.1 m/s with a noisy heading does not anchor at the curvature limit.
-ANCHOR_MIN_SPEED_MPS = 1.0
 # How the speed floor at 0 differentiates (PlannerConfig.speed_floor, config.SPEED_FLOORS); both give the same plan.
 #   clamp: the paper's max(0, v); no gradient where v < 0, so a plan stuck at standstill passes none
 #     (on the demo store 9-11 % of the training scenarios: benchmarks/known_answer_detection.py).
@@ -30,17 +27,22 @@ ANCHOR_MIN_SPEED_MPS = 1.0
 #     0.54 -> 0.50 AUC; self-influence 0.64 -> 0.70), so the paper's clamp stays the default.
 
 
-def anchor_controls(ego_state: torch.Tensor) -> torch.Tensor:
-    """(B, 1, 2) the present (acceleration [m/s^2], curvature [1/m]) from ego_state (B, 6), within the limits.
+def anchor_controls(ego_state: torch.Tensor, gain: float) -> torch.Tensor:
+    """(B, 1, 2) the controls ``plan_anchor=acceleration`` offsets the MLP's from: ``gain`` x the ego's
+    present acceleration (ego_state (B, 5), its mean over the last 0.5 s) within the limit, and no
+    curvature; broadcast over the horizon.
 
-    The curvature is the yaw rate over the speed (at least ``ANCHOR_MIN_SPEED_MPS``); held for the
-    whole horizon and rolled out, it is about the constant-acceleration baseline's plan (that one
-    holds the yaw rate, this the curvature, so they part where the speed changes).
+    Two choices, each measured in closed loop (demo store, 16 validation scenarios, seed 3407):
+    - The gain is below 1 because the next call's present acceleration is what the tracker made of
+      this plan, about anchor + residual: at gain 1 every call adds its residual to the last and the
+      plans ran away (comfortable 0.38, CLS-NR 0 against 21 unanchored); at gain g the acceleration
+      settles at residual / (1 - g). Open loop, 0.75 x the present acceleration held is also a better
+      plan than all of it (planADE 3.72 against 3.85 m with the curvature, untrained).
+    - The curvature (yaw rate / speed) is not anchored: anchoring it too made the closed-loop plans
+      swerve (comfortable 0.56-0.69 against 1.0, CLS-NR 12-17 against 18-28 without it).
     """
-    accel = ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
-    curvature = ego_state[:, 5] / ego_state[:, 3].abs().clamp(min=ANCHOR_MIN_SPEED_MPS)  # (B,)
-    curvature = curvature.clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)
-    return torch.stack([accel, curvature], dim=-1)[:, None]  # (B, 1, 2), broadcast over the horizon
+    accel = gain * ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
+    return torch.stack([accel, torch.zeros_like(accel)], dim=-1)[:, None]  # (B, 1, 2)
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -103,11 +105,12 @@ class PlanningHead(nn.Module):
         self.register_buffer("output_scale", torch.tensor(scale), persistent=False)
         self.scaled = scale != (1.0, 1.0)
         self.speed_floor = cfg.speed_floor
-        self.anchored = cfg.plan_anchor == "constant_acceleration"
+        self.anchored = cfg.plan_anchor == "acceleration"
+        self.anchor_gain = cfg.plan_anchor_gain
 
     def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                 ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """ego_content (B, M, d), route (B, R, P, 3), route_valid (B, R, P), ego_state (B, 6).
+        """ego_content (B, M, d), route (B, R, P, 3), route_valid (B, R, P), ego_state (B, 5).
 
         Returns plan (B, T, 3) and the clipped controls (B, T, 2).
         """
@@ -120,5 +123,5 @@ class PlanningHead(nn.Module):
         if self.scaled:
             controls = controls * self.output_scale.to(controls.dtype)
         if self.anchored:  # the MLP's outputs are offsets from the present controls
-            controls = controls + anchor_controls(ego_state).to(controls.dtype)
+            controls = controls + anchor_controls(ego_state, self.anchor_gain).to(controls.dtype)
         return unicycle_rollout(controls, ego_state, speed_floor=self.speed_floor)

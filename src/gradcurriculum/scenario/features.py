@@ -43,19 +43,27 @@ MAX_ACCEL_MPS2 = 5.0  # [m/s^2] clip of a measured acceleration (noisy on record
 ACCEL_WINDOW = 5  # past frames an agent's present acceleration is measured over (0.5 s)
 
 
+def along_track_acceleration(velocity, velocity_before):
+    """(...,) [m/s^2] the change of velocity (..., 2) [m/s] over the last ``ACCEL_WINDOW`` frames, projected
+    on the present direction of motion, clipped to +-``MAX_ACCEL_MPS2``; numpy arrays or torch tensors.
+    A mean over 0.5 s, steadier than one frame's acceleration (0 for an agent standing still)."""
+    speed = ((velocity**2).sum(-1)) ** 0.5  # (...,)
+    direction = velocity / speed.clip(min=1e-6)[..., None]  # (..., 2) unit, or 0 when standing
+    accel = ((velocity - velocity_before) * direction).sum(-1) / (ACCEL_WINDOW * DT_S)
+    return accel.clip(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)
+
+
 def constant_acceleration_path(position, velocity, velocity_before, times):
     """(..., T, 2) [m] an agent moving on along its present velocity's direction at its present
     along-track acceleration, stopping at 0 m/s (no reversing); numpy arrays or torch tensors.
 
     position, velocity (..., 2) [m], [m/s] now; velocity_before (..., 2) [m/s] ``ACCEL_WINDOW`` frames
-    earlier; times (T,) [s] after the present. The acceleration is the change of velocity over that
-    window projected on the present direction, clipped to +-``MAX_ACCEL_MPS2``. An agent standing
-    still stays (its direction is unknown).
+    earlier; times (T,) [s] after the present. The acceleration is ``along_track_acceleration``. An
+    agent standing still stays (its direction is unknown).
     """
     speed = ((velocity**2).sum(-1)) ** 0.5  # (...,)
     direction = velocity / speed.clip(min=1e-6)[..., None]  # (..., 2) unit, or 0 when standing
-    accel = ((velocity - velocity_before) * direction).sum(-1) / (ACCEL_WINDOW * DT_S)  # (...,) along-track
-    accel = accel.clip(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)
+    accel = along_track_acceleration(velocity, velocity_before)  # (...,)
     stop_s = speed / (-accel).clip(min=1e-9)  # (...,) when a braking agent halts; huge when accelerating
     moving_s = times.clip(max=stop_s[..., None])  # (..., T) time spent moving by each step
     dist = speed[..., None] * moving_s + 0.5 * accel[..., None] * moving_s**2  # (..., T) [m] along the path
