@@ -37,7 +37,7 @@ def test_learning_recipe_parses_for_the_cpu_presets():
         cfg = load_config("paper", [*GRID_PRESETS[preset]["train"], "data=d", "out=o"])
         assert cfg.lr_schedule == "cosine" and cfg.plan_loss_weight == 3.0
         assert cfg.planner_overrides["prediction_anchor"] == "constant_acceleration"
-        assert cfg.planner_overrides["plan_anchor"] == "constant_acceleration"
+        assert cfg.planner_overrides["plan_anchor"] == "acceleration"
 
 
 def test_input_normalization_divides_each_channel_by_its_documented_scale():
@@ -148,51 +148,56 @@ def test_prediction_output_scale_is_the_unit_of_the_mean_offsets():
     torch.testing.assert_close(scaled(content, anchor)[0], raw(content, anchor)[0])
 
 
-def test_plan_anchor_starts_the_plan_at_the_present_acceleration_and_curvature(batch):
+def test_plan_anchor_starts_the_plan_at_a_share_of_the_present_acceleration(batch):
     import numpy as np
 
-    from gradcurriculum.planner.planning_head import MAX_ACCEL_MPS2, MAX_CURVATURE_PER_M
+    from gradcurriculum.planner.planning_head import MAX_ACCEL_MPS2
 
-    # Ego pasts with known motion: heading turning at 0.2 rad/s, 5 m/s, longitudinal acceleration
-    # -1.5 m/s^2 now, except scenario 3 (at 0.5 m/s, so its curvature is over the 1 m/s floor).
+    # Ego pasts with known motion: straight along x, braking at 1.5 m/s^2, 5 m/s now.
     ego = batch.ego_past.clone()
-    t = DT_S * torch.arange(NUM_PAST)  # (Tp,)
-    ego[..., 2] = 0.2 * (t - t[-1])  # heading [rad], 0 now
-    ego[..., 3], ego[..., 5] = 5.0, -1.5
-    ego[3, :, 3] = 0.5
+    t = DT_S * torch.arange(NUM_PAST) - DT_S * (NUM_PAST - 1)  # (Tp,) [s], 0 now
+    ego[..., 2], ego[..., 4] = 0.0, 0.0  # heading, vy
+    ego[..., 3] = 5.0 - 1.5 * t  # vx [m/s]
     batch = dataclasses.replace(batch, ego_past=ego)
-    torch.manual_seed(0)
-    model = build_model("tiny", plan_anchor="constant_acceleration", dropout=0.0).eval()
-    torch.nn.init.zeros_(model.planning_head.controls[-1].weight)  # the MLP's own offsets are then zero
-    with torch.no_grad():
-        out = model(batch)
-    expected = torch.tensor([[-1.5, 0.2 / 5.0]] * 3 + [[-1.5, 0.2 / 1.0]])  # (B, 2) accel, curvature
-    for k in range(model.config.horizon):
-        torch.testing.assert_close(out.controls[:, k], expected, rtol=1e-5, atol=1e-6)
-    # Rolled out: braking from 5 m/s at 1.5 m/s^2 stops after 3.33 s and stays; the heading turns by
-    # curvature x distance (semi-implicit Euler: speed after each step's acceleration).
-    speed = np.maximum(5.0 - 1.5 * DT_S * np.arange(1, model.config.horizon + 1), 0.0)
-    heading = np.cumsum(0.04 * speed * DT_S)
-    x = np.cumsum(speed * np.cos(heading) * DT_S)
-    np.testing.assert_allclose(out.plan[0, :, 2].numpy(), heading, atol=1e-5)
-    np.testing.assert_allclose(out.plan[0, :, 0].numpy(), x, atol=1e-4)
-    xy = torch.cat([torch.zeros(1, 2), out.plan[0, :, :2]])  # (T + 1, 2), from the origin
-    assert xy.diff(dim=0).norm(dim=-1).sum() == pytest.approx(25.0 / 3.0, abs=0.3)  # path v0^2 / 2a = 8.33 m
-    # The default (the paper's) leaves the controls absolute: the same zeroed MLP plans constant velocity.
+    plans = {}
+    for gain in (0.75, 1.0):
+        torch.manual_seed(0)
+        model = build_model("tiny", plan_anchor="acceleration", plan_anchor_gain=gain, dropout=0.0).eval()
+        torch.nn.init.zeros_(model.planning_head.controls[-1].weight)  # the MLP's own offsets are then zero
+        with torch.no_grad():
+            out = model(batch)
+        expected = torch.tensor([-1.5 * gain, 0.0]).expand(len(ego), model.config.horizon, 2)  # no curvature
+        torch.testing.assert_close(out.controls, expected, rtol=1e-5, atol=1e-5)
+        plans[gain] = out.plan
+    # Rolled out (semi-implicit Euler: the speed after each step's acceleration), gain 0.75: the car
+    # brakes at 1.125 m/s^2, stops after 4.4 s and stays.
+    speed = np.maximum(5.0 - 1.125 * DT_S * np.arange(1, 81), 0.0)
+    np.testing.assert_allclose(plans[0.75][0, :, 0].numpy(), np.cumsum(speed * DT_S), atol=1e-4)
+    np.testing.assert_allclose(plans[0.75][0, :, 1:].numpy(), 0.0, atol=1e-6)
+    assert plans[0.75][0, -1, 0] == pytest.approx(25.0 / 2.25, abs=0.3)  # v0^2 / 2a = 11.1 m
+    assert plans[1.0][0, -1, 0] == pytest.approx(25.0 / 3.0, abs=0.3)
+    # The default (the paper's) leaves the controls absolute: the same zeroed MLP plans constant speed.
     plain = build_model("tiny", dropout=0.0).eval()
     torch.nn.init.zeros_(plain.planning_head.controls[-1].weight)
     with torch.no_grad():
         assert plain(batch).controls.abs().max() == 0.0
-    assert (PRESETS["paper"].plan_anchor, MAX_ACCEL_MPS2, MAX_CURVATURE_PER_M) == ("zero", 5.0, 0.5)
+    assert (PRESETS["paper"].plan_anchor, MAX_ACCEL_MPS2) == ("zero", 5.0)
 
 
 def test_plan_anchor_stays_within_the_control_limits():
     from gradcurriculum.planner.planning_head import anchor_controls
 
-    state = torch.tensor([[0.0, 0.0, 0.0, 10.0, 9.0, 0.1], [0.0, 0.0, 0.0, 0.0, -7.0, 1.0]])  # (B, 6)
-    torch.testing.assert_close(anchor_controls(state)[:, 0], torch.tensor([[5.0, 0.01], [-5.0, 0.5]]))
+    # (B, 6) x, y, heading, speed, acceleration (beyond the 5 m/s^2 limit), yaw rate
+    state = torch.tensor([[0.0, 0.0, 0.0, 10.0, 9.0, 0.1], [0.0, 0.0, 0.0, 0.0, -7.0, 1.0]])
+    torch.testing.assert_close(anchor_controls(state, 0.75)[:, 0], torch.tensor([[3.75, 0.0], [-3.75, 0.0]]))
+    # Curvature = yaw rate / speed, the speed at least 1 m/s, within the 0.5 1/m limit, times its gain.
+    torch.testing.assert_close(anchor_controls(state, 0.75, 0.5)[:, 0], torch.tensor([[3.75, 0.005], [-3.75, 0.25]]))
     with pytest.raises(ValueError, match="plan_anchor"):
         build_model("tiny", plan_anchor="ridge")
+    with pytest.raises(ValueError, match="plan_anchor_gain"):
+        build_model("tiny", plan_anchor_gain=1.5)
+    with pytest.raises(ValueError, match="plan_anchor_curvature_gain"):
+        build_model("tiny", plan_anchor_curvature_gain=-0.1)
 
 
 def test_constant_acceleration_anchor_starts_every_mode_where_the_baseline_predicts(batch):

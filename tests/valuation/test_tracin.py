@@ -49,14 +49,14 @@ def test_fast_engines_match_loop_cpu_preset(vstore, engine):
 
 @pytest.mark.parametrize("engine", ["jvp", "vmap"])
 def test_fast_engines_match_loop_with_the_recipe_network_options(vstore, engine):
-    # The demo's planner: normalised inputs, output units, and plan and prediction anchored at
-    # constant acceleration (data-only offsets, which forward-mode AD and vmap must pass through).
+    # The demo's planner: normalised inputs, output units, and the plan and predictions anchored at
+    # the present accelerations (data-only offsets, which forward-mode AD and vmap must pass through).
     from gradcurriculum.experiments.grid import LEARNING_RECIPE
     from gradcurriculum.planner.model import build_model
 
     options = {o.split("=")[0].removeprefix("planner_overrides."): o.split("=")[1]
                for o in LEARNING_RECIPE if o.startswith("planner_overrides.")}
-    assert options["plan_anchor"] == "constant_acceleration"
+    assert options["plan_anchor"] == "acceleration"
     kwargs = {k: (v == "true" if v in ("true", "false") else float(v) if k.endswith("scale") or k == "dropout" else v)
               for k, v in options.items()}
     torch.manual_seed(0)

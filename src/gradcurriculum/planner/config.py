@@ -53,6 +53,7 @@ class PlannerConfig:
     #   head plans about that acceleration held instead of constant speed (planning_head.anchor_controls)
     plan_anchor_gain: float = 0.75  # share of the present acceleration the anchor holds (below 1, so a
     #   planner driving on its own outputs in closed loop settles instead of integrating its residuals)
+    plan_anchor_curvature_gain: float = 0.0  # share of the present curvature (yaw rate / speed) it holds
     speed_floor: str = "clamp"  # SPEED_FLOORS: clamp (paper: no gradient below 0 m/s) |
     #   straight_through (the same plans; the gradient passes the floor, so a plan stuck at standstill has one)
 
@@ -68,8 +69,9 @@ class PlannerConfig:
             raise ValueError("curvature_output_scale, accel_output_scale and prediction_output_scale must be > 0")
         if self.prediction_anchor not in PREDICTION_ANCHORS:
             raise ValueError(f"prediction_anchor must be one of {PREDICTION_ANCHORS}, got {self.prediction_anchor!r}")
-        if not 0.0 <= self.plan_anchor_gain <= 1.0:
-            raise ValueError(f"plan_anchor_gain must be in [0, 1], got {self.plan_anchor_gain}")
+        for name in ("plan_anchor_gain", "plan_anchor_curvature_gain"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.plan_anchor not in PLAN_ANCHORS:
             raise ValueError(f"plan_anchor must be one of {PLAN_ANCHORS}, got {self.plan_anchor!r}")
         if self.speed_floor not in SPEED_FLOORS:

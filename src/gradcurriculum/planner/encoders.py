@@ -17,7 +17,7 @@ from torch import nn
 from gradcurriculum.planner.config import PlannerConfig
 from gradcurriculum.planner.layers import SelfAttentionBlock, mlp
 from gradcurriculum.scenario.batch import ScenarioBatch
-from gradcurriculum.scenario.features import ACCEL_WINDOW, along_track_acceleration
+from gradcurriculum.scenario.features import ACCEL_WINDOW, along_track_acceleration, present_yaw_rate
 from gradcurriculum.scenario.contract import (
     CROSSWALK_POINTS,
     EGO_PAST_CHANNELS,
@@ -48,8 +48,8 @@ class SceneEncoding:
     agent_valid: torch.Tensor  # (B, 1 + N) bool, the ego is always valid
     agent_velocity: torch.Tensor  # (B, 1 + N, 2) present vx, vy [m/s] in the ego frame
     agent_velocity_before: torch.Tensor  # (B, 1 + N, 2) vx, vy ACCEL_WINDOW frames earlier (present if unobserved)
-    ego_state: torch.Tensor  # (B, 5) present ego x [m], y [m], heading [rad], speed [m/s], and
-    #   along-track acceleration [m/s^2] over the last 0.5 s
+    ego_state: torch.Tensor  # (B, 6) present ego x [m], y [m], heading [rad], speed [m/s], and
+    #   along-track acceleration [m/s^2] and yaw rate [rad/s], each over the last 0.5 s
     route_lanes: torch.Tensor  # (B, R, P, 3) raw route polylines, padded points zeroed
     route_valid: torch.Tensor  # (B, R, P) bool
 
@@ -197,9 +197,9 @@ class SceneEncoder(nn.Module):
         velocity_before = torch.cat([ego[:, None, before, 3:5], neighbors[:, :, before, 3:5]], dim=1)  # (B, 1 + N, 2)
         observed = torch.cat([ego_valid, batch.neighbors_past_valid[:, :, before]], dim=1)  # (B, 1 + N)
         velocity_before = torch.where(observed[..., None], velocity_before, velocity)
-        # (B, 5) x, y, heading, vx (the speed is the body-frame vx), acceleration over the last 0.5 s
+        # (B, 6) x, y, heading, vx (the speed is the body-frame vx), acceleration and yaw rate over the last 0.5 s
         accel = along_track_acceleration(velocity[:, 0], velocity_before[:, 0])  # (B,)
-        ego_state = torch.cat([ego[:, -1, :4], accel[:, None]], dim=-1)
+        ego_state = torch.cat([ego[:, -1, :4], accel[:, None], present_yaw_rate(ego[..., 2])[:, None]], dim=-1)
         route_valid = batch.route_lanes_valid
         route = torch.where(route_valid[..., None], batch.route_lanes.to(dtype), 0.0)  # (B, R, P, 3)
         return SceneEncoding(x, valid, present, agent_valid, velocity, velocity_before, ego_state, route, route_valid)

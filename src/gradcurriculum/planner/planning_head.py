@@ -27,7 +27,7 @@ MAX_CURVATURE_PER_M = 0.5  # [1/m] |curvature| limit
 #     0.54 -> 0.50 AUC; self-influence 0.64 -> 0.70), so the paper's clamp stays the default.
 
 
-def anchor_controls(ego_state: torch.Tensor, gain: float) -> torch.Tensor:
+def anchor_controls(ego_state: torch.Tensor, gain: float, curvature_gain: float = 0.0) -> torch.Tensor:
     """(B, 1, 2) the controls ``plan_anchor=acceleration`` offsets the MLP's from: ``gain`` x the ego's
     present acceleration (ego_state (B, 5), its mean over the last 0.5 s) within the limit, and no
     curvature; broadcast over the horizon.
@@ -42,7 +42,9 @@ def anchor_controls(ego_state: torch.Tensor, gain: float) -> torch.Tensor:
       swerve (comfortable 0.56-0.69 against 1.0, CLS-NR 12-17 against 18-28 without it).
     """
     accel = gain * ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
-    return torch.stack([accel, torch.zeros_like(accel)], dim=-1)[:, None]  # (B, 1, 2)
+    curvature = ego_state[:, 5] / ego_state[:, 3].abs().clamp(min=1.0)  # (B,) yaw rate / speed (>= 1 m/s)
+    curvature = curvature_gain * curvature.clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)
+    return torch.stack([accel, curvature], dim=-1)[:, None]  # (B, 1, 2)
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
@@ -107,6 +109,7 @@ class PlanningHead(nn.Module):
         self.speed_floor = cfg.speed_floor
         self.anchored = cfg.plan_anchor == "acceleration"
         self.anchor_gain = cfg.plan_anchor_gain
+        self.anchor_curvature_gain = cfg.plan_anchor_curvature_gain
 
     def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                 ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -123,5 +126,5 @@ class PlanningHead(nn.Module):
         if self.scaled:
             controls = controls * self.output_scale.to(controls.dtype)
         if self.anchored:  # the MLP's outputs are offsets from the present controls
-            controls = controls + anchor_controls(ego_state, self.anchor_gain).to(controls.dtype)
+            controls = controls + anchor_controls(ego_state, self.anchor_gain, self.anchor_curvature_gain).to(controls.dtype)
         return unicycle_rollout(controls, ego_state, speed_floor=self.speed_floor)
