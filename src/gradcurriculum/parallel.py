@@ -170,8 +170,31 @@ def task_map(backend: str = "local", workers: int = 1, address: str | None = Non
         for pending in in_flight_jobs:
             for _, handle in pending:
                 handle.wait(timeout=_DRAIN_TIMEOUT_S)
-        pool.terminate()
+        if all(handle.ready() for pending in in_flight_jobs for _, handle in pending):
+            pool.close()  # idle workers leave on their sentinel: no signal, so none can be missed
+        else:
+            # Terminating kills workers with SIGTERM, and Pool's handler thread may fork replacements
+            # meanwhile; one forked while the parent catches SIGTERM and signalled before its
+            # initializer ran ignores it, and join then hangs (seen once in the suite under load).
+            with _sigterm_default_in_main_thread():
+                pool.terminate()
         pool.join()
+
+
+@contextlib.contextmanager
+def _sigterm_default_in_main_thread():
+    """SIGTERM at its default in this process for the block (signals can be set in the main thread only)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
 
 
 def _submit_ray(remote, fn, torch_threads, extra, item):

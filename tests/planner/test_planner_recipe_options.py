@@ -210,7 +210,8 @@ def test_constant_acceleration_anchor_starts_every_mode_where_the_baseline_predi
     with torch.no_grad():
         out = model(batch)
     n = model.config.num_predicted
-    arrays = {"neighbors_past": batch.neighbors_past.numpy(), "neighbors_past_valid": batch.neighbors_past_valid.numpy()}
+    arrays = {"neighbors_past": batch.neighbors_past.numpy(),
+              "neighbors_past_valid": batch.neighbors_past_valid.numpy()}
     expected = torch.from_numpy(neighbor_constant_acceleration(arrays, n)).float()  # (B, n, T, 2)
     valid = batch.neighbors_valid[:, :n]
     for trajectories in out.trajectories:

@@ -17,7 +17,6 @@ from torch import nn
 from gradcurriculum.planner.config import PlannerConfig
 from gradcurriculum.planner.layers import SelfAttentionBlock, mlp
 from gradcurriculum.scenario.batch import ScenarioBatch
-from gradcurriculum.scenario.features import ACCEL_WINDOW, along_track_acceleration, present_yaw_rate
 from gradcurriculum.scenario.contract import (
     CROSSWALK_POINTS,
     EGO_PAST_CHANNELS,
@@ -26,6 +25,7 @@ from gradcurriculum.scenario.contract import (
     NEIGHBOR_PAST_CHANNELS,
     POLYLINE_CHANNELS,
 )
+from gradcurriculum.scenario.features import ACCEL_WINDOW, along_track_acceleration, present_yaw_rate
 
 # Fixed divisors per input channel when ``input_normalization`` is on: positions in units of 20 m,
 # speeds of 10 m/s, accelerations of 2 m/s^2, sizes of 5 m, so every input is O(1). Raw inputs of

@@ -28,18 +28,17 @@ MAX_CURVATURE_PER_M = 0.5  # [1/m] |curvature| limit
 
 
 def anchor_controls(ego_state: torch.Tensor, gain: float, curvature_gain: float = 0.0) -> torch.Tensor:
-    """(B, 1, 2) the controls ``plan_anchor=acceleration`` offsets the MLP's from: ``gain`` x the ego's
-    present acceleration (ego_state (B, 5), its mean over the last 0.5 s) within the limit, and no
-    curvature; broadcast over the horizon.
+    """(B, 1, 2) the controls ``plan_anchor=acceleration`` offsets the MLP's from, broadcast over the
+    horizon: ``gain`` x the ego's present acceleration and ``curvature_gain`` x its present curvature
+    (yaw rate / speed, the speed at least 1 m/s), each within its limit; ego_state (B, 6).
 
-    Two choices, each measured in closed loop (demo store, 16 validation scenarios, seed 3407):
-    - The gain is below 1 because the next call's present acceleration is what the tracker made of
-      this plan, about anchor + residual: at gain 1 every call adds its residual to the last and the
-      plans ran away (comfortable 0.38, CLS-NR 0 against 21 unanchored); at gain g the acceleration
-      settles at residual / (1 - g). Open loop, 0.75 x the present acceleration held is also a better
-      plan than all of it (planADE 3.72 against 3.85 m with the curvature, untrained).
-    - The curvature (yaw rate / speed) is not anchored: anchoring it too made the closed-loop plans
-      swerve (comfortable 0.56-0.69 against 1.0, CLS-NR 12-17 against 18-28 without it).
+    Why shares below 1 (measured in closed loop on the demo store, 16 validation scenarios): the next
+    call's present acceleration is what the tracker made of this plan, about anchor + residual. At
+    gain 1 every call adds its residual to the last, and the planners ran away (demo grid with both
+    gains 1: CLS-NR 10.5, uniform, against 41.3 unanchored, though its open-loop planADE was the best,
+    3.28 m); at gain g the acceleration settles at residual / (1 - g). Open loop, 0.75 x the present
+    acceleration held is also a better plan than all of it (3.91 against 4.05 m, untrained). The
+    recipe holds no curvature: 0.5 of it gained 0.08 m open loop over three seeds, within their spread.
     """
     accel = gain * ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
     curvature = ego_state[:, 5] / ego_state[:, 3].abs().clamp(min=1.0)  # (B,) yaw rate / speed (>= 1 m/s)
@@ -57,7 +56,8 @@ def unicycle_rollout(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Integrate controls (B, T, 2) = (acceleration [m/s^2], curvature [1/m]) from state (B, >= 4).
 
-    state = present x [m], y [m], yaw [rad], speed [m/s] (further columns are ignored). Semi-implicit Euler, as the release:
+    state = present x [m], y [m], yaw [rad], speed [m/s] (further columns are ignored). Semi-implicit
+    Euler, as the release:
     speed_t = max(0, v0 + sum_{s<=t} a_s dt), yaw_t = yaw0 + sum kappa_s v_s dt, then positions
     from speed_t and yaw_t. Returns the plan (B, T, 3) x, y [m], yaw [rad] wrapped to [-pi, pi),
     and the clipped controls (B, T, 2). ``speed_floor`` (``config.SPEED_FLOORS``) changes only the gradient.
@@ -126,5 +126,6 @@ class PlanningHead(nn.Module):
         if self.scaled:
             controls = controls * self.output_scale.to(controls.dtype)
         if self.anchored:  # the MLP's outputs are offsets from the present controls
-            controls = controls + anchor_controls(ego_state, self.anchor_gain, self.anchor_curvature_gain).to(controls.dtype)
+            anchor = anchor_controls(ego_state, self.anchor_gain, self.anchor_curvature_gain)  # (B, 1, 2)
+            controls = controls + anchor.to(controls.dtype)
         return unicycle_rollout(controls, ego_state, speed_floor=self.speed_floor)

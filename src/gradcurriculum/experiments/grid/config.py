@@ -75,14 +75,14 @@ class GridConfig:
     report_metrics: list[str] = field(default_factory=lambda: ["plan_ade"])
 
 
-# The recipe that makes the small planners learn within CPU budgets (measured in the closing note of
+# The recipe that makes the small planners learn within CPU budgets (measured in the closing notes of
 # the planner-learning issue; each is a documented config field, and `paper` sets none of them):
 # inputs in O(1) units; the plan's accelerations as residuals over 0.75 x the ego's present one and
 # the predictions as residuals over each agent's constant-acceleration path (an untrained planner then
-# starts near the constant-acceleration baseline instead of constant velocity); curvature outputs in units of 0.01 1/m (raw curvature
-# outputs were the largest single cause of slow learning); no dropout (short runs underfit; dropout's
-# mask draws were also 20 % of a CPU step); cosine LR with warm-up; the planning terms weighted 3x
-# against the 2 x 11 prediction terms; clipping at 1.
+# starts near the constant-acceleration baseline instead of constant velocity); curvature outputs in
+# units of 0.01 1/m (raw curvature outputs were the largest single cause of slow learning); no dropout
+# (short runs underfit; dropout's mask draws were also 20 % of a CPU step); cosine LR with warm-up;
+# the planning terms weighted 3x against the 2 x 11 prediction terms; clipping at 1.
 LEARNING_RECIPE = [
     "planner_overrides.input_normalization=true", "planner_overrides.prediction_anchor=constant_acceleration",
     "planner_overrides.plan_anchor=acceleration",
