@@ -107,3 +107,21 @@ def test_evaluate_model_progress_bar(store_dir, capsys):
     assert quiet.keys() == loud.keys()
     with pytest.raises(ValueError, match="batch_size must be >= 1, got 0"):
         evaluate_model(build_model("tiny"), store, "val", batch_size=0)
+
+
+def test_scoring_and_closed_loop_import_no_lightning_and_training_still_exports_everything():
+    """Each Ray or pool worker that scores imports valuation and training.checkpoint; Lightning is
+    about 1.7 s of its start, so only training itself may load it (training/__init__ is lazy)."""
+    import subprocess
+    import sys
+
+    import gradcurriculum.training as training
+
+    probe = ("import sys; import gradcurriculum.valuation.sharded, gradcurriculum.valuation.influence, "
+             "gradcurriculum.closedloop.evaluate, gradcurriculum.training.checkpoint; "
+             "print('lightning' in sys.modules)")
+    assert subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout == "False\n"
+    for name in training.__all__:
+        assert getattr(training, name) is not None
+    with pytest.raises(AttributeError, match="no attribute 'trian'"):
+        training.trian  # noqa: B018
