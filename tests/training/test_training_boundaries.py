@@ -121,7 +121,11 @@ def test_scoring_and_closed_loop_import_no_lightning_and_training_still_exports_
              "gradcurriculum.closedloop.evaluate, gradcurriculum.training.checkpoint; "
              "print('lightning' in sys.modules)")
     assert subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout == "False\n"
+    import inspect
+
+    import gradcurriculum.training.evaluate  # noqa: F401  (a submodule sharing the function's name)
+
     for name in training.__all__:
-        assert getattr(training, name) is not None
+        assert not inspect.ismodule(getattr(training, name)), name  # `evaluate` is the function, not its module
     with pytest.raises(AttributeError, match="no attribute 'trian'"):
         training.trian  # noqa: B018

@@ -7,24 +7,27 @@
     result = train(cfg, weighting=UniformWeighting("loss"))
     model, meta = load_planner(result.best_checkpoint)
 
-Attributes load their submodule on first use (PEP 562), so ``training.checkpoint`` and
-``training.evaluate`` (what valuation, the closed loop and every Ray or pool worker that scores
-need) do not import Lightning: that import is about 1.7 s of each worker's start.
+``train`` and the Lightning module load on first use (PEP 562): valuation, the closed loop and
+every pool or Ray worker that scores import ``training.checkpoint`` and ``training.evaluate``, and
+Lightning is about 1.7 s of each worker's start.
 """
 
 import importlib
 
-_EXPORTS = {
-    "CheckpointError": "checkpoint", "list_epoch_checkpoints": "checkpoint", "load_planner": "checkpoint",
-    "read_checkpoint": "checkpoint", "evaluate": "evaluate", "evaluate_model": "evaluate",
-    "NonFiniteLossError": "module", "RunDirError": "recipe", "RunResult": "recipe", "train": "recipe",
-    "TableWeighting": "weighting", "UniformWeighting": "weighting", "Weighting": "weighting",
-    "weight_summary": "weighting",
-}
-__all__ = sorted(_EXPORTS)
+from gradcurriculum.training.checkpoint import CheckpointError, list_epoch_checkpoints, load_planner, read_checkpoint
+from gradcurriculum.training.evaluate import evaluate, evaluate_model
+from gradcurriculum.training.weighting import TableWeighting, UniformWeighting, Weighting, weight_summary
+
+_LAZY = {"NonFiniteLossError": "module", "RunDirError": "recipe", "RunResult": "recipe", "train": "recipe"}
+
+__all__ = [
+    "CheckpointError", "NonFiniteLossError", "RunDirError", "RunResult", "TableWeighting", "UniformWeighting",
+    "Weighting", "evaluate", "evaluate_model", "list_epoch_checkpoints", "load_planner", "read_checkpoint",
+    "train", "weight_summary",
+]
 
 
 def __getattr__(name: str):
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(f"{__name__}.{_EXPORTS[name]}"), name)
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
