@@ -50,22 +50,19 @@ def table(store_dir, value_of_row):
     return {store.scenario_ids[r]: value_of_row(i) for i, r in enumerate(rows)}
 
 
-@pytest.mark.parametrize("plan_weight", [1.0, 3.0])
-def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, store_dir, tmp_path, plan_weight):
-    cfg = make_cfg(f"plan_loss_weight={plan_weight}")
-    ones = TableWeighting(table(store_dir, lambda i: 1.0))
-    train(cfg, ones)
+def plain_loop(cfg, store_dir, after_step=None):
+    """The reference: a hand-written AdamW loop with the trainer's seeds, order, schedule, clipping and
+    kernel, and the documented loss ``total + (plan_loss_weight - 1) x planning``; ``after_step(model)``
+    is called after every optimizer step. Returns the trained model."""
+    import lightning as L
 
-    # The reference: a hand-written AdamW loop with the same seeds, order, schedule and clipping.
     store = ScenarioStore(store_dir)
     rows = store.rows("train")
-    torch.manual_seed(cfg.seed)
-    import lightning as L
     L.seed_everything(cfg.seed, verbose=False)
     model = build_model(planner_config(cfg))
     fused = (cfg.fused_optimizer and cfg.precision == "32-true") or None  # the trainer's kernel choice
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)
-    for epoch in (1, 2):
+    for epoch in range(1, cfg.epochs + 1):
         for g in opt.param_groups:
             g["lr"] = cfg.lr * lr_factor(cfg, epoch - 1)
         torch.manual_seed(torch_seed(cfg.seed, epoch))
@@ -74,12 +71,23 @@ def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, 
         for i in range(0, len(order), cfg.batch_size):
             batch = store.batch(order[i : i + cfg.batch_size])
             terms = per_scenario_loss(model(batch), batch)
-            loss = (terms.total + (plan_weight - 1.0) * terms.planning).mean()  # the documented weighting
+            loss = (terms.total + (cfg.plan_loss_weight - 1.0) * terms.planning).mean()
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
-    assert_same_state(final_state(cfg.out and tmp_path / "run", 2), model.state_dict(), atol=1e-6)
+            if after_step is not None:
+                after_step(model)
+    return model
+
+
+@pytest.mark.parametrize("plan_weight", [1.0, 3.0])
+def test_all_ones_weights_equal_a_plain_unweighted_loop_step_for_step(make_cfg, store_dir, tmp_path, plan_weight):
+    cfg = make_cfg(f"plan_loss_weight={plan_weight}")
+    assert cfg.epochs == 2
+    train(cfg, TableWeighting(table(store_dir, lambda i: 1.0)))
+    model = plain_loop(cfg, store_dir)
+    assert_same_state(final_state(tmp_path / "run", 2), model.state_dict(), atol=1e-6)
 
 
 def test_ema_decay_checkpoints_hold_the_exponential_average_of_the_plain_loop(make_cfg, store_dir, tmp_path):
@@ -87,30 +95,13 @@ def test_ema_decay_checkpoints_hold_the_exponential_average_of_the_plain_loop(ma
     cfg = make_cfg(f"ema_decay={decay}")
     result = train(cfg)
 
-    store = ScenarioStore(store_dir)
-    rows = store.rows("train")
-    import lightning as L
-    L.seed_everything(cfg.seed, verbose=False)
-    model = build_model(planner_config(cfg))
-    fused = (cfg.fused_optimizer and cfg.precision == "32-true") or None
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay, fused=fused)
-    average = None
-    for epoch in (1, 2):
-        for g in opt.param_groups:
-            g["lr"] = cfg.lr * lr_factor(cfg, epoch - 1)
-        torch.manual_seed(torch_seed(cfg.seed, epoch))
-        model.train()
-        order = rows[epoch_order(len(rows), cfg.seed, epoch)]
-        for i in range(0, len(order), cfg.batch_size):
-            batch = store.batch(order[i : i + cfg.batch_size])
-            loss = per_scenario_loss(model(batch), batch).total.mean()
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-            opt.step()
-            live = {k: v.detach().clone() for k, v in model.state_dict().items()}
-            # The first update copies the weights; later ones move the average by (1 - decay).
-            average = live if average is None else {k: decay * average[k] + (1 - decay) * live[k] for k in live}
+    average = {}
+
+    def update(model):  # the first update copies the weights; later ones move the average by (1 - decay)
+        live = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        average.update(live if not average else {k: decay * average[k] + (1 - decay) * live[k] for k in live})
+
+    model = plain_loop(cfg, store_dir, after_step=update)
     assert_same_state(final_state(tmp_path / "run", 2), average, atol=1e-6)
     # The live weights differ from the average (else the comparison above could not fail).
     live_ckpt = read_checkpoint(tmp_path / "run" / "checkpoints" / "epoch=02.ckpt")["current_model_state"]
@@ -120,6 +111,7 @@ def test_ema_decay_checkpoints_hold_the_exponential_average_of_the_plain_loop(ma
     avg_model = build_model(planner_config(cfg))
     avg_model.load_state_dict(average)
     avg_model.eval()
+    store = ScenarioStore(store_dir)
     with torch.no_grad():
         val = store.batch(store.rows("val"))
         assert per_scenario_loss(avg_model(val), val).total.mean().item() == pytest.approx(

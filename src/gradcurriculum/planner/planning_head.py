@@ -37,7 +37,7 @@ def anchor_controls(ego_state: torch.Tensor, gain: float, curvature_gain: float 
     gain 1 every call adds its residual to the last, and the planners ran away (demo grid with both
     gains 1: CLS-NR 10.5, uniform, against 41.3 unanchored, though its open-loop planADE was the best,
     3.28 m); at gain g the acceleration settles at residual / (1 - g). Open loop, 0.75 x the present
-    acceleration held is also a better plan than all of it (3.91 against 4.05 m, untrained). The
+    acceleration held is also a better plan than all of it (4.13 against 4.29 m, untrained). The
     recipe holds no curvature: 0.5 of it gained 0.08 m open loop over three seeds, within their spread.
     """
     accel = gain * ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
