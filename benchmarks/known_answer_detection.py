@@ -9,7 +9,7 @@
 2. One uniform run with the demo grid preset's training recipe (``GRID_PRESETS['demo']``).
 3. Scores under the *final* checkpoint with eta = 1 (the paper's reading): training loss,
    metadata, and TracIn ``dot`` / ``cosine`` / ``self`` on the ``total`` / ``planning`` /
-   ``prediction`` loss (``valuation.tracin.score_tracin``), then ``valuation.detect``
+   ``prediction`` / ``ego-prediction`` loss (``valuation.tracin.score_tracin``), then ``valuation.detect``
    (ROC AUC, precision at k, both directions; the random row is the analytic 0.5 and k/n).
 4. The measurements behind the chance-level gradient scores (issue 16, item 2), clean vs
    corrupted scenarios (``hypotheses``):
@@ -42,7 +42,7 @@ import torch
 
 RESULTS = Path(__file__).resolve().parent / "results"
 VARIANTS = ("dot", "cosine", "self")
-LOSSES = ("total", "planning", "prediction")
+LOSSES = ("total", "planning", "prediction", "ego-prediction")
 
 
 # --- 1. data ---------------------------------------------------------------------------------
@@ -90,9 +90,9 @@ def all_scores(store, ckpt: Path, out_dir: Path, batch_size: int, quick: bool = 
     """Every score file (reused when ``out_dir`` has it); the last three re-score TracIn with the
     planner's ``speed_floor=straight_through`` (the same plans; the gradient passes the floor).
 
-    ``quick``: loss, metadata, TracIn dot / cosine / self on the total loss, cosine on the prediction
-    loss, and dot / total and cosine / prediction at the *first* epoch's checkpoint (``first_ckpt``),
-    the checkpoint that detected best on swap-future."""
+    ``quick``: loss, metadata, TracIn dot / cosine / self on the total and the ego-prediction loss,
+    cosine on the prediction loss, and dot / total and cosine / prediction at the *first* epoch's
+    checkpoint (``first_ckpt``)."""
     from gradcurriculum.valuation.checkpoints import load_checkpoint
     from gradcurriculum.valuation.loss import score_loss
     from gradcurriculum.valuation.metadata import score_metadata
@@ -103,7 +103,7 @@ def all_scores(store, ckpt: Path, out_dir: Path, batch_size: int, quick: bool = 
     jobs += [(f"tracin-{v}-{lo}", lambda v=v, lo=lo: score_tracin(
         store, [ckpt], variant=v, loss=lo, weighting="uniform", batch_size=batch_size, progress=False))
         for lo in LOSSES for v in VARIANTS
-        if not quick or lo == "total" or (v, lo) == ("cosine", "prediction")]
+        if not quick or lo in ("total", "ego-prediction") or (v, lo) == ("cosine", "prediction")]
     if quick:
         jobs += [(f"tracin-{v}-{lo}-first-epoch", lambda v=v, lo=lo: score_tracin(
             store, [first_ckpt], variant=v, loss=lo, weighting="uniform", batch_size=batch_size, progress=False))
@@ -238,7 +238,7 @@ def hypotheses(ckpt: Path, store, labels: np.ndarray, batch_size: int) -> dict:
     out["global"] = {
         **{f"cos(g_train_mean, g_val)/{lo}": float(means[f"train/{lo}"] @ means[f"val/{lo}"]
                                                     / (means[f"train/{lo}"].norm() * means[f"val/{lo}"].norm()))
-           for lo in LOSSES},
+           for lo in ("total", "planning", "prediction")},
         "|g_val prediction| / |g_val planning|": float(means["val/prediction"].norm() / means["val/planning"].norm()),
     }
     return out

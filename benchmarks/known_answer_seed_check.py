@@ -2,7 +2,8 @@
 
 Trains one more demo-recipe uniform run on a corrupted store that ``known_answer_detection.py``
 made (``--work W``: W/corrupt, or W/corrupt-KIND), then scores cosine on the prediction loss at the
-first epoch's checkpoint, and dot / total and cosine / prediction at the final one (eta = 1), and
+first epoch's checkpoint, and dot / total, cosine / prediction and dot and cosine on the ego's
+prediction NLL (``ego-prediction``) at the final one (eta = 1), and
 prints AUC and precision at k in the expected direction (low = corrupted).
 
     python benchmarks/known_answer_seed_check.py --work W --seed 42
@@ -42,10 +43,12 @@ def main() -> None:
     train_ids = store.scenario_ids[store.rows("train")]
     for name, ckpt, variant, loss in [("cosine / prediction, first epoch", first, "cosine", "prediction"),
                                       ("dot / total, final", final, "dot", "total"),
-                                      ("cosine / prediction, final", final, "cosine", "prediction")]:
+                                      ("cosine / prediction, final", final, "cosine", "prediction"),
+                                      ("dot / ego-prediction, final", final, "dot", "ego-prediction"),
+                                      ("cosine / ego-prediction, final", final, "cosine", "ego-prediction")]:
         table = score_tracin(store, [ckpt], variant=variant, loss=loss, weighting="uniform", progress=False)
         d = detect(-table.series().reindex(train_ids).to_numpy(), labels)  # opponents (low) = corrupted
-        print(f"seed {args.seed}  {name:34s} AUC {d.auc_high:.3f}  P@k {d.precision_high:.3f}")
+        print(f"seed {args.seed}  {name:34s} AUC {d.auc_high:.3f}  P@k {d.precision_high:.3f}", flush=True)
 
 
 if __name__ == "__main__":

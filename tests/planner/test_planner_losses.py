@@ -8,7 +8,13 @@ import torch
 import torch.nn.functional as F
 
 from gradcurriculum.planner import PlannerOutput, build_model, per_scenario_loss, planning_loss
-from gradcurriculum.planner.losses import LABEL_SMOOTHING, prediction_loss, prediction_targets, smooth_l1
+from gradcurriculum.planner.losses import (
+    LABEL_SMOOTHING,
+    ego_prediction_nll,
+    prediction_loss,
+    prediction_targets,
+    smooth_l1,
+)
 from gradcurriculum.planner.testing import cast_batch, random_batch
 
 
@@ -119,3 +125,28 @@ def test_loss_accepts_a_hand_built_output():
     )
     terms = per_scenario_loss(out, batch)
     assert torch.equal(terms.planning, torch.zeros(2))
+
+
+def test_ego_prediction_nll_by_hand_is_the_egos_share_of_every_level():
+    """The hand case's two levels: the ego's slots only ((0.5 m off, log sigma 0) and (exact, log
+    sigma 0.5)), each / (A x T) as in the training loss; the neighbour's exact-but-uncertain slots
+    and the absent agent's garbage leave it unchanged."""
+    batch = hand_case()
+    A, M, T = 3, 2, 80
+    levels = []
+    for ego_xy, ego_log_sigma in ((2.5, 0.0), (2.0, 0.5)):
+        traj = torch.zeros(1, A, M, T, 4)
+        traj[0, 0, 0, :, :2], traj[0, 0, 0, :, 2:] = ego_xy, ego_log_sigma  # best ego mode
+        traj[0, 0, 1, :, :2] = 9.0
+        traj[0, 1, :, :, :2], traj[0, 1, :, :, 2:] = 1.0, 1.0  # neighbour: exact, log sigma 1
+        traj[0, 2] = 123.0  # absent agent
+        levels.append(traj)
+    out = PlannerOutput(trajectories=tuple(levels), scores=(torch.zeros(1, A, M),) * 2,
+                        plan=batch.ego_future.clone(), controls=torch.zeros(1, T, 2))
+    level_0 = T * 0.5 * (0.5**2 + 0.5**2)
+    level_1 = T * (0.5 + 0.5)  # zero residual, log sigma 0.5 in x and y
+    torch.testing.assert_close(ego_prediction_nll(out, batch), torch.tensor([(level_0 + level_1) / (A * T)]))
+    # ... and it is the whole prediction NLL once the neighbour is gone
+    batch.neighbors_valid[:] = False
+    total = sum(per_scenario_loss(out, batch).prediction_nll)
+    torch.testing.assert_close(ego_prediction_nll(out, batch), total)

@@ -105,7 +105,30 @@ def test_lissa_repetitions_as_tasks_give_the_same_scores(vstore, ckpts):
     from gradcurriculum.valuation.influence import score_influence
 
     cfg = LissaConfig(depth=4, damping=0.1, scale=1e9, repetitions=3, batch_size=2)
-    one = score_influence(vstore, ckpts[0], cfg, progress=False, device="cpu")
-    pooled = score_influence(vstore, ckpts[0], cfg, progress=False, device="cpu", workers=2, threads=1)
+    # batch_size 2: the 8 training rows make 4 batches, so the dot pass runs as 2 blocks of 2 batches
+    one = score_influence(vstore, ckpts[0], cfg, progress=False, device="cpu", batch_size=2)
+    pooled = score_influence(vstore, ckpts[0], cfg, progress=False, device="cpu", workers=2, threads=1, batch_size=2)
     np.testing.assert_array_equal(one.frame["score"].to_numpy(), pooled.frame["score"].to_numpy())
     assert one.meta["lissa_diagnostic"] == pooled.meta["lissa_diagnostic"]
+
+
+def test_influence_dot_pass_in_blocks_equals_one_pass(vstore, ckpts):
+    """The dot pass as 3 pool tasks over blocks of whole batches (8 rows, batch 2: blocks of 2, 1
+    and 1 batches) gives every row's g_i . v in row order, bit for bit the one-pass dots; a block
+    count above the number of batches is capped (no empty block)."""
+    from gradcurriculum.planner.model import forward_ad_safe
+    from gradcurriculum.valuation.checkpoints import load_checkpoint
+    from gradcurriculum.valuation.influence import _sharded_dots
+    from gradcurriculum.valuation.tracin import batches, planner_objective
+
+    model = load_checkpoint(ckpts[0], vstore).model.eval()
+    rows = vstore.rows("train")
+    gen = torch.Generator().manual_seed(0)
+    v = {k: torch.randn(p.shape, generator=gen) for k, p in model.named_parameters()}
+    with forward_ad_safe():  # the LSTM's forward-mode AD (the engines' own setting)
+        expected = all_dots(planner_objective(model, "all"), v, batches(vstore, rows, 2), "jvp")
+    opts = dict(engine="jvp", params="all", precision="fp32", batch_size=2, progress=False)
+    for workers in (3, 9):
+        got = _sharded_dots(model, vstore, rows, v, workers, "local", None, 1, torch.device("cpu"), **opts)
+        assert got.shape == (len(rows),)
+        np.testing.assert_array_equal(got, expected)

@@ -198,3 +198,18 @@ def test_ray_equals_local(tmp_path, vstore, ckpts, local_ray):
         assert a.meta["merged_shards"] == 2
         assert_same_scores(a, b, score_columns(a))
         assert no_timing(a.meta) == no_timing(b.meta)
+
+
+@pytest.mark.filterwarnings("ignore:LiSSA repetitions disagree")
+def test_influence_on_ray_equals_one_process(vstore, ckpts, local_ray):
+    """score influence --backend ray: LiSSA's repetitions and the dot pass's blocks as Ray tasks give
+    the one-process scores and diagnostic exactly (1 torch thread everywhere)."""
+    from gradcurriculum.valuation.influence import LissaConfig, score_influence
+
+    cfg = LissaConfig(depth=3, damping=0.1, scale=1e9, repetitions=2, batch_size=2)
+    one = score_influence(vstore, ckpts[0], cfg, progress=False, device="cpu", batch_size=2)
+    ray = score_influence(vstore, ckpts[0], cfg, progress=False, device="cpu", batch_size=2, backend="ray",
+                          workers=2, threads=1)
+    np.testing.assert_array_equal(one.frame["score"].to_numpy(), ray.frame["score"].to_numpy())
+    assert one.meta["lissa_diagnostic"] == ray.meta["lissa_diagnostic"]
+    assert no_timing(one.meta) == no_timing(ray.meta)

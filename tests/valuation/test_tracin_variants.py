@@ -32,6 +32,17 @@ def loss_term(terms, loss: str, out=None, b=None) -> torch.Tensor:
         diff = out.plan - b.ego_future  # (1, T, 3); yaw wrapped through atan2, not the package's wrap_angle
         yaw = torch.atan2(torch.sin(diff[..., 2]), torch.cos(diff[..., 2]))
         return 0.5 * (diff[..., 0] ** 2 + diff[..., 1] ** 2 + yaw**2).mean(-1) / 3
+    if loss == "ego-prediction":  # the ego's best mode (smallest ADE) per level, its NLL / (A x T)
+        total = 0.0
+        for traj in out.trajectories:  # (1, A, M, T, 4)
+            A, T = traj.shape[1], traj.shape[3]
+            ego = traj[0, 0]  # (M, T, 4)
+            err = (ego[..., :2].detach() - b.ego_future[0, None, :, :2]).norm(dim=-1).mean(-1)  # (M,)
+            best = ego[int(err.argmin())]  # (T, 4)
+            log_sigma = best[:, 2:].clamp(-2.0, 2.0)
+            z = (b.ego_future[0, :, :2] - best[:, :2]) / log_sigma.exp()
+            total = total + (log_sigma.sum() + 0.5 * z.square().sum()) / (A * T)
+        return total[None]
     if loss == "total":
         return terms.total
     if loss == "planning":
@@ -93,7 +104,7 @@ def test_norm_variants_match_hand_loop(vstore, ckpts, hand, variant, engine):
 
 
 @pytest.mark.parametrize(("variant", "engine"), [("dot", "jvp"), ("cosine", "vmap"), ("self", "loop")])
-@pytest.mark.parametrize("loss", ["planning", "prediction", "planning-l2"])
+@pytest.mark.parametrize("loss", ["planning", "prediction", "planning-l2", "ego-prediction"])
 def test_loss_terms_match_hand_loop(vstore, ckpts, hand, loss, variant, engine):
     g, gv = hand(loss)
     t = score_tracin(vstore, ckpts[:1], engine=engine, variant=variant, loss=loss, weighting="uniform",
@@ -152,8 +163,9 @@ def test_bad_choices_are_refused(vstore, ckpts):
         score_tracin(vstore, ckpts[:1], variant="relatif", progress=False)
     with pytest.raises(KeyError, match="unknown TracIn loss"):
         score_tracin(vstore, ckpts[:1], loss="plan", progress=False)
-    with pytest.raises(ValueError, match="every gradient would be 0"):
-        score_tracin(vstore, ckpts[:1], params="head", loss="prediction", progress=False)
+    for loss in ("prediction", "ego-prediction"):
+        with pytest.raises(ValueError, match="every gradient would be 0"):
+            score_tracin(vstore, ckpts[:1], params="head", loss=loss, progress=False)
     with pytest.raises(ValueError, match="never looks at the validation set"):
         score_tracin(vstore, ckpts[:1], variant="self", val_filter="scenario_id == 'dup'", progress=False)
 

@@ -80,15 +80,22 @@ def best_mode(trajectories: torch.Tensor, targets: PredictionTargets) -> torch.T
     return ade.argmin(dim=-1)
 
 
-def prediction_loss(trajectories: torch.Tensor, scores: torch.Tensor,
-                    targets: PredictionTargets) -> tuple[torch.Tensor, torch.Tensor]:
-    """One level's (NLL, CE), each (B,): trajectories (B, A, M, T, 4), scores (B, A, M)."""
+def best_mode_nll(trajectories: torch.Tensor, targets: PredictionTargets) -> tuple[torch.Tensor, torch.Tensor]:
+    """(Gaussian NLL (B, A, T) of each agent's best mode at every step, invalid steps included;
+    that mode (B, A)): trajectories (B, A, M, T, 4) as x, y, log sigma_x, log sigma_y."""
     B, A, M, T, _ = trajectories.shape
     mode = best_mode(trajectories, targets)  # (B, A)
     chosen = trajectories.gather(2, mode[:, :, None, None, None].expand(B, A, 1, T, 4)).squeeze(2)  # (B, A, T, 4)
     log_sigma = chosen[..., 2:].clamp(LOG_SIGMA_MIN, LOG_SIGMA_MAX)  # (B, A, T, 2)
     z = (targets.xy - chosen[..., :2]) * torch.exp(-log_sigma)  # (B, A, T, 2) standardised residual
-    nll = log_sigma.sum(-1) + 0.5 * z.square().sum(-1)  # (B, A, T)
+    return log_sigma.sum(-1) + 0.5 * z.square().sum(-1), mode  # (B, A, T), (B, A)
+
+
+def prediction_loss(trajectories: torch.Tensor, scores: torch.Tensor,
+                    targets: PredictionTargets) -> tuple[torch.Tensor, torch.Tensor]:
+    """One level's (NLL, CE), each (B,): trajectories (B, A, M, T, 4), scores (B, A, M)."""
+    B, A, M, T, _ = trajectories.shape
+    nll, mode = best_mode_nll(trajectories, targets)  # (B, A, T), (B, A)
     nll = torch.where(targets.step_valid, nll, torch.zeros_like(nll)).sum((1, 2)) / (A * T)  # (B,)
 
     # Cross-entropy with label smoothing, written out (F.cross_entropy's definition):
@@ -132,6 +139,21 @@ def per_scenario_loss(output: PlannerOutput, batch: ScenarioBatch) -> LossTerms:
     plan_trajectory, plan_final = planning_loss(output.plan.to(dtype), batch.ego_future)
     total = torch.stack(nlls).sum(0) + torch.stack(ces).sum(0) + plan_trajectory + plan_final
     return LossTerms(total, tuple(nlls), tuple(ces), plan_trajectory, plan_final)
+
+
+def ego_prediction_nll(output: PlannerOutput, batch: ScenarioBatch) -> torch.Tensor:
+    """(B,) the ego's own share of every level's prediction NLL, as it enters the training loss
+    (its best mode's NLL over the T steps, / (A x T) as every slot's): ``prediction_nll`` without
+    the neighbours' slots. A scoring objective for TracIn (``--loss ego-prediction``): it is the
+    one term whose gradient grows with the error of the ego's recorded future (the NLL's is
+    z / sigma, unbounded, where the plan's SmoothL1 is capped at 1), without the neighbours'
+    terms, which a wrong ego future leaves unchanged (issue 16's diagnosis)."""
+    dtype = torch.promote_types(output.plan.dtype, torch.float32)
+    B, A, M, T, _ = output.trajectories[0].shape
+    targets = prediction_targets(batch, A - 1, dtype)
+    per_level = [best_mode_nll(trajectories.to(dtype), targets)[0][:, 0].sum(-1) / (A * T)  # (B,); ego always valid
+                 for trajectories in output.trajectories]
+    return torch.stack(per_level).sum(0)
 
 
 def batch_loss(output: PlannerOutput, batch: ScenarioBatch) -> torch.Tensor:

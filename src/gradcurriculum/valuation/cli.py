@@ -145,7 +145,8 @@ def tracin(
     loss: str = typer.Option(
         "total", help="Objective differentiated for g_i and g_val: total (training loss) | planning "
                       "(plan trajectory + final, SmoothL1) | prediction (every level's NLL + CE) | planning-l2 "
-                      "(scoring only: the plan's squared error, whose gradient grows with the error)."),
+                      "(scoring only: the plan's squared error, whose gradient grows with the error) | "
+                      "ego-prediction (scoring only: the ego's own NLL slots; finds wrong ego futures best)."),
     engine: str = typer.Option(
         "auto", help="auto (jvp for dot, vmap for cosine/self) | jvp (batched forward-mode; dot only) | "
                      "vmap (per-example gradients) | loop (reference)."),
@@ -300,9 +301,10 @@ def influence(
     device: str = DEVICE,
     precision: str = typer.Option("fp32", "--precision", help="fp32 | bf16 | fp16 autocast (needs --hvp rev-rev)."),
     backend: str = typer.Option("local", "--backend", help="local (process pool) | ray: LiSSA's repetitions, one "
-                                "task each (with --workers > 1 or ray); the scores do not depend on it."),
+                                "task each, then the dot pass in --workers blocks (with --workers > 1 or ray); "
+                                "the scores do not depend on it."),
     address: str = ADDRESS,
-    workers: int = typer.Option(1, "--workers", min=1, help="LiSSA repetitions computed at once."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Tasks at once: LiSSA repetitions, then dot-pass blocks."),
     threads: int = TASK_THREADS,
     constant: str = CONSTANT,
     progress: bool = PROGRESS,

@@ -26,6 +26,7 @@ autocast's backward mixes bf16 and fp32 matmul operands), so reduced precision n
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import itertools
 import time
@@ -168,9 +169,12 @@ def score_influence(store: ScenarioStore | str | Path, checkpoint, cfg: LissaCon
                     address: str | None = None, threads: int = 1) -> ScoreTable:
     """Influence score table of the training scenarios under one checkpoint (on ``device``).
 
-    ``backend`` / ``workers`` / ``address``: LiSSA's repetitions (its cost: depth x repetitions
-    Hessian-vector products, sequential within a repetition) run as ``parallel.task_map`` jobs, one
-    per repetition, ``threads`` torch threads each; the scores do not depend on the backend."""
+    ``backend`` / ``workers`` / ``address`` (with ``workers > 1`` or ``backend="ray"``): LiSSA's
+    repetitions (its cost: depth x repetitions Hessian-vector products, sequential within a
+    repetition) run as ``parallel.task_map`` jobs, one per repetition, and then the dot pass
+    ``g_i . H^-1 g_val`` over the training rows as ``workers`` jobs, each a block of whole batches;
+    ``threads`` torch threads per job. g_val is computed once, here. The scores do not depend on the
+    backend, and equal the one-process scores bit for bit at the same threads."""
     from gradcurriculum.devices import resolve_device
     from gradcurriculum.planner.model import forward_ad_safe
     from gradcurriculum.valuation.checkpoints import LoadedCheckpoint, load_checkpoint
@@ -193,12 +197,16 @@ def score_influence(store: ScenarioStore | str | Path, checkpoint, cfg: LissaCon
         raise ScoreError(f"no {split!r} scenarios to score in {store.root}")
     val_rows = validation_rows(store, val_filter)
     model = ck.model.eval()
-    with forward_ad_safe():
+    with forward_ad_safe(), contextlib.ExitStack() as session:
         obj = planner_objective(model, params, precision=precision)
         g_val, _ = mean_gradient(obj, batches(store, val_rows, batch_size, "g_val", progress, device))
 
         sample = training_sampler(store, all_train, cfg.batch_size, device)
         estimates = None
+        if backend == "ray":  # one Ray instance for both maps (repetitions, then dots), not two start-ups
+            from gradcurriculum.parallel import ray_session
+
+            session.enter_context(ray_session(address, workers * threads))
         if backend != "local" or workers > 1:  # the repetitions are independent: one task each
             from gradcurriculum.parallel import task_map
 
@@ -206,14 +214,18 @@ def score_influence(store: ScenarioStore | str | Path, checkpoint, cfg: LissaCon
                    "precision": precision, "g_val": {k: t.cpu() for k, t in g_val.items()}, "cfg": cfg,
                    "device": str(device), "all_train": all_train}
             with task_map(backend, min(workers, cfg.repetitions), address, shared=job, torch_threads=threads,
-                          gpus_per_task=1 if device.type == "cuda" and backend == "ray" else 0,
-                          start="spawn" if device.type == "cuda" else "fork") as imap:
+                          **_placement(backend, device)) as imap:
                 estimates = [{k: t.to(device) for k, t in e.items()}
                              for e in tqdm(imap(_repetition_task, range(cfg.repetitions)), total=cfg.repetitions,
                                            desc="lissa repetitions", disable=not progress, leave=False)]
         res = lissa(obj, g_val, sample, cfg, progress, estimates)
-        train = batches(store, rows, batch_size, f"influence[{engine}]", progress, device)
-        scores = all_dots(obj, res.ihvp, train, engine)
+        if backend != "local" or workers > 1:  # the dot pass: one task per block of whole batches
+            scores = _sharded_dots(model, store, rows, res.ihvp, workers, backend, address, threads, device,
+                                   engine=engine, params=params, precision=precision, batch_size=batch_size,
+                                   progress=progress)
+        else:
+            train = batches(store, rows, batch_size, f"influence[{engine}]", progress, device)
+            scores = all_dots(obj, res.ihvp, train, engine)
     meta = {
         "method": "influence-lissa" if params == "all" else f"influence-lissa-{params}",
         "direction": DIRECTION, "engine": engine, "params": params, "device": str(device), "precision": precision,
@@ -241,3 +253,43 @@ def _repetition_task(r: int, job: dict) -> Params:
     with forward_ad_safe():
         obj = planner_objective(model, job["params"], precision=job["precision"])
         return {k: t.cpu() for k, t in lissa_repetition(obj, v, sample, cfg, r).items()}
+
+
+def _placement(backend: str, device: torch.device) -> dict:
+    """task_map keywords for tasks that run the planner on ``device``: a GPU each on a Ray cluster,
+    and spawned (not forked) local workers when CUDA is in use (CUDA cannot be forked)."""
+    cuda = device.type == "cuda"
+    return {"gpus_per_task": 1 if cuda and backend == "ray" else 0, "start": "spawn" if cuda else "fork"}
+
+
+def _sharded_dots(model, store: ScenarioStore, rows: np.ndarray, ihvp: Params, workers: int, backend: str,
+                  address: str | None, threads: int, device: torch.device, **options) -> np.ndarray:
+    """``g_i . H^-1 g_val`` for ``rows`` as ``workers`` tasks, each a block of whole batches
+    (``tracin.shard_rows``), so every batch holds the scenarios it holds in one pass and, at the same
+    threads, the scores equal the one-pass scores bit for bit whatever the backend."""
+    from gradcurriculum.parallel import task_map
+    from gradcurriculum.valuation.tracin import shard_rows
+
+    n = max(1, min(workers, -(-len(rows) // options["batch_size"])))  # no empty block
+    blocks = [shard_rows(rows, (i, n), options["batch_size"]) for i in range(n)]
+    job = {"model": copy.deepcopy(model).cpu(), "store": str(store.root), "ihvp": {k: t.cpu() for k, t in ihvp.items()},
+           "device": str(device), **options}
+    with task_map(backend, n, address, shared=job, torch_threads=threads, **_placement(backend, device)) as imap:
+        parts = list(tqdm(imap(_dots_task, blocks), total=n, desc=f"influence[{options['engine']}] blocks",
+                          disable=not options["progress"], leave=False))
+    return np.concatenate(parts)
+
+
+def _dots_task(rows: np.ndarray, job: dict) -> np.ndarray:
+    """One block of the dot pass in a worker: ``g_i . H^-1 g_val`` for its rows."""
+    from gradcurriculum.devices import resolve_device
+    from gradcurriculum.planner.model import forward_ad_safe
+    from gradcurriculum.valuation.tracin import batches, planner_objective
+
+    device = resolve_device(job["device"])
+    model = job["model"].to(device).eval()
+    v = {k: t.to(device) for k, t in job["ihvp"].items()}
+    with forward_ad_safe():
+        obj = planner_objective(model, job["params"], precision=job["precision"])
+        return all_dots(obj, v, batches(ScenarioStore(job["store"]), rows, job["batch_size"], device=device),
+                        job["engine"])

@@ -5,7 +5,8 @@
 
 ``l`` is the planner's full training loss of one scenario (``per_scenario_loss(...).total``,
 ``loss="total"``, the default), or one part of it (``LOSSES``: ``planning`` = plan trajectory +
-final step, ``prediction`` = every level's NLL + CE), the same objective for g_i and g_val; it is
+final step, ``prediction`` = every level's NLL + CE, ``ego-prediction`` = the ego's own slots of
+every level's NLL), or the scoring-only ``planning-l2``; the same objective for g_i and g_val; it is
 computed in eval mode (dropout off) under ``forward_ad_safe()``, so scores are deterministic.
 ``w_t`` is the learning rate stored in checkpoint t (``weighting="lr"``, the default; 1 when
 a checkpoint records none) or 1 (``weighting="uniform"``). Positive = proponent: a gradient
@@ -55,7 +56,7 @@ import torch
 from tqdm.auto import tqdm
 
 from gradcurriculum.devices import resolve_device
-from gradcurriculum.planner.losses import per_scenario_loss
+from gradcurriculum.planner.losses import ego_prediction_nll, per_scenario_loss
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.store import ScenarioStore
 from gradcurriculum.valuation.checkpoints import LoadedCheckpoint, load_checkpoint
@@ -84,7 +85,6 @@ DIRECTIONS = {
 }
 VARIANTS = tuple(DIRECTIONS)
 WEIGHTINGS = ("lr", "uniform")
-# The objective whose gradient is taken (for g_i and g_val): a function of planner.losses.LossTerms.
 def _planning_l2(out, batch: ScenarioBatch) -> torch.Tensor:
     """(B,) half the mean squared plan error [m^2, rad^2] over the 80 steps and x, y, yaw (yaw wrapped).
 
@@ -105,7 +105,9 @@ LOSSES = {
     "planning": lambda out, b: per_scenario_loss(out, b).planning,  # plan trajectory + final step (SmoothL1)
     "prediction": lambda out, b: torch.stack(per_scenario_loss(out, b).prediction).sum(0),  # every level's NLL + CE
     "planning-l2": _planning_l2,  # scoring only: the plan's squared error (see _planning_l2)
+    "ego-prediction": lambda out, b: ego_prediction_nll(out, b),  # scoring only: the ego's own NLL terms
 }
+PREDICTION_ONLY = ("prediction", "ego-prediction")  # no gradient reaches the planning head
 
 
 def planner_objective(model: torch.nn.Module, params: str = "all", loss: str = "total",
@@ -131,8 +133,8 @@ def check_choices(params: str = "all", loss: str = "total", variant: str = "dot"
         raise KeyError(f"unknown TracIn loss {loss!r}; known: {list(LOSSES)}")
     if variant not in VARIANTS:
         raise KeyError(f"unknown TracIn variant {variant!r}; known: {list(VARIANTS)}")
-    if params == "head" and loss == "prediction":
-        raise ValueError("TracIn params='head' with loss='prediction': the prediction terms do not depend on the "
+    if params == "head" and loss in PREDICTION_ONLY:
+        raise ValueError(f"TracIn params='head' with loss={loss!r}: the prediction terms do not depend on the "
                          "planning head's parameters, so every gradient would be 0; use params='all'")
 
 

@@ -59,7 +59,7 @@ class GridConfig:
     # The TracIn score the curricula read (valuation/tracin.py): the paper's dot product of the total
     # loss by default; cosine / self need tracin_engine=vmap or loop (per-scenario gradient norms).
     tracin_variant: str = "dot"  # dot | cosine | self
-    tracin_loss: str = "total"  # total | planning | prediction | planning-l2
+    tracin_loss: str = "total"  # total | planning | prediction | planning-l2 | ego-prediction
     # TracIn and loss scores in this many shards on the grid's backend (a GPU each on a Ray cluster with
     # GPUs; valuation/sharded.py); 0: one pass in this process. The scores do not depend on it.
     score_shards: int = 0
