@@ -85,6 +85,8 @@ DIRECTIONS = {
 }
 VARIANTS = tuple(DIRECTIONS)
 WEIGHTINGS = ("lr", "uniform")
+
+
 def _planning_l2(out, batch: ScenarioBatch) -> torch.Tensor:
     """(B,) half the mean squared plan error [m^2, rad^2] over the 80 steps and x, y, yaw (yaw wrapped).
 
@@ -105,7 +107,7 @@ LOSSES = {
     "planning": lambda out, b: per_scenario_loss(out, b).planning,  # plan trajectory + final step (SmoothL1)
     "prediction": lambda out, b: torch.stack(per_scenario_loss(out, b).prediction).sum(0),  # every level's NLL + CE
     "planning-l2": _planning_l2,  # scoring only: the plan's squared error (see _planning_l2)
-    "ego-prediction": lambda out, b: ego_prediction_nll(out, b),  # scoring only: the ego's own NLL terms
+    "ego-prediction": ego_prediction_nll,  # scoring only: the ego's own NLL slots (see planner.losses)
 }
 PREDICTION_ONLY = ("prediction", "ego-prediction")  # no gradient reaches the planning head
 
