@@ -217,3 +217,63 @@ def test_constant_acceleration_anchor_starts_every_mode_where_the_baseline_predi
     for trajectories in out.trajectories:
         for m in range(model.config.modes):
             torch.testing.assert_close(trajectories[:, 1:, m, :, :2][valid], expected[valid], rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_held_acceleration_path_by_hand(backend):
+    """hold 1 s: speeding up at 2 m/s^2 from 10 m/s, then 12 m/s; braking at 2 m/s^2 from 10 m/s,
+    then 8 m/s; braking at 4 m/s^2 from 2 m/s halts at 0.5 s and stays (no reversing); a standing
+    agent stays. Along-track accelerations come from the velocity 0.5 s earlier (ACCEL_WINDOW)."""
+    import numpy as np
+
+    from gradcurriculum.scenario.features import ACCEL_WINDOW, constant_acceleration_path
+
+    window_s = ACCEL_WINDOW * DT_S
+    position = np.array([[0.0, 0.0], [5.0, 5.0], [0.0, 0.0], [1.0, 2.0]])
+    velocity = np.array([[10.0, 0.0], [0.0, 10.0], [0.0, -2.0], [0.0, 0.0]])  # east, north, south, standing
+    accel = np.array([2.0, -2.0, -4.0, 0.0])  # along track [m/s^2]
+    before = velocity - accel[:, None] * window_s * np.array([[1, 0], [0, 1], [0, -1], [1, 0]])
+    times = np.array([0.5, 1.0, 3.0])
+    expected_dist = np.array([[5.25, 11.0, 35.0],  # 10 t + t^2 up to 1 s, then 11 + 12 (t - 1)
+                              [4.75, 9.0, 25.0],  # 10 t - t^2 up to 1 s, then 9 + 8 (t - 1)
+                              [0.5, 0.5, 0.5],  # halts after 2 * 0.5 - 2 * 0.25 = 0.5 m
+                              [0.0, 0.0, 0.0]])
+    direction = np.array([[1, 0], [0, 1], [0, -1], [0, 0]], dtype=float)
+    expected = position[:, None] + direction[:, None] * expected_dist[..., None]  # (4, 3, 2)
+    args = (position, velocity, before, times)
+    if backend == "torch":
+        args = tuple(torch.from_numpy(a) for a in args)
+    got = constant_acceleration_path(*args, hold_s=1.0)
+    np.testing.assert_allclose(np.asarray(got), expected, atol=1e-9)
+    # beyond its hold the path is the plain constant-acceleration one up to the hold
+    plain = constant_acceleration_path(*args)
+    np.testing.assert_allclose(np.asarray(plain)[:2, :2], expected[:2, :2], atol=1e-9)
+    assert abs(float(plain[0, 2, 0]) - (10 * 3 + 9)) < 1e-9  # held forever: 10 t + t^2 at 3 s
+
+
+def test_held_acceleration_anchor_starts_every_mode_at_the_held_path(batch):
+    """An untrained head (zeroed output layer) on the held anchor predicts every neighbour where the
+    held-acceleration baseline does, and differs from the plain constant-acceleration anchor."""
+    import numpy as np
+
+    from gradcurriculum.planner.baselines import neighbor_constant_acceleration
+    from gradcurriculum.planner.decoders import ACCEL_HOLD_S
+    from gradcurriculum.scenario.features import ACCEL_WINDOW
+
+    batch.neighbors_past[:, :, -1 - ACCEL_WINDOW, 3:5] *= 0.7  # every neighbour speeds up: the hold matters
+    torch.manual_seed(0)
+    model = build_model("tiny", prediction_anchor="held_acceleration").eval()
+    for head in [model.decoder.level0.head, *(lv.head for lv in model.decoder.levels)]:
+        torch.nn.init.zeros_(head.trajectory[-1].weight)
+    with torch.no_grad():
+        out = model(batch)
+    n = model.config.num_predicted
+    arrays = {"neighbors_past": batch.neighbors_past.numpy(),
+              "neighbors_past_valid": batch.neighbors_past_valid.numpy()}
+    expected = torch.from_numpy(neighbor_constant_acceleration(arrays, n, hold_s=ACCEL_HOLD_S)).float()
+    plain = torch.from_numpy(neighbor_constant_acceleration(arrays, n)).float()  # (B, n, T, 2)
+    valid = batch.neighbors_valid[:, :n]
+    assert not np.allclose(expected[valid].numpy(), plain[valid].numpy(), atol=1e-2)  # the hold matters here
+    for trajectories in out.trajectories:
+        for m in range(model.config.modes):
+            torch.testing.assert_close(trajectories[:, 1:, m, :, :2][valid], expected[valid], rtol=1e-5, atol=1e-4)

@@ -100,15 +100,17 @@ def neighbor_constant_velocity(arrays: Arrays, num_predicted: int = NUM_PREDICTE
     return xy[:, :, None, :] + v[:, :, None, :] * STEPS_S[None, None, :, None]  # (B, n, T, 2)
 
 
-def neighbor_constant_acceleration(arrays: Arrays, num_predicted: int = NUM_PREDICTED) -> np.ndarray:
+def neighbor_constant_acceleration(arrays: Arrays, num_predicted: int = NUM_PREDICTED,
+                                   hold_s: float | None = None) -> np.ndarray:
     """(B, n, T, 2) [m]: each neighbour on along its present velocity at its present along-track
-    acceleration (measured over the last 0.5 s; 0 where that frame is unobserved), stopping at 0 m/s."""
+    acceleration (measured over the last 0.5 s; 0 where that frame is unobserved), stopping at 0 m/s;
+    ``hold_s``: that acceleration for at most this long [s], then the speed reached."""
     past = np.asarray(arrays["neighbors_past"][:, :num_predicted], dtype=np.float64)  # (B, n, Tp, 11)
     before = -1 - ACCEL_WINDOW
     observed = np.asarray(arrays["neighbors_past_valid"][:, :num_predicted, before], dtype=bool)  # (B, n)
     v_now = past[:, :, -1, 3:5]
     v_before = np.where(observed[..., None], past[:, :, before, 3:5], v_now)  # (B, n, 2)
-    return constant_acceleration_path(past[:, :, -1, 0:2], v_now, v_before, STEPS_S)  # (B, n, T, 2)
+    return constant_acceleration_path(past[:, :, -1, 0:2], v_now, v_before, STEPS_S, hold_s)  # (B, n, T, 2)
 
 
 # --- the ridge regression ------------------------------------------------------------------------

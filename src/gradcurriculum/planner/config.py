@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
 
-PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration")
+PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration", "held_acceleration")
 PLAN_ANCHORS = ("zero", "acceleration")
 SPEED_FLOORS = ("clamp", "straight_through")  # planning_head.unicycle_rollout: how the floor at 0 m/s differentiates
 
@@ -47,7 +47,8 @@ class PlannerConfig:
     prediction_output_scale: float = 1.0  # metres per unit of the Gaussian head's mean offsets (1 = raw, paper)
     prediction_anchor: str = "position"  # position: modes regress offsets from the present position |
     #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t) |
-    #   constant_acceleration: from its present along-track acceleration held, stopping at 0 m/s
+    #   constant_acceleration: from its present along-track acceleration held, stopping at 0 m/s |
+    #   held_acceleration: the same for at most 1 s, then at the speed reached (decoders.ACCEL_HOLD_S)
     plan_anchor: str = "zero"  # zero: the planning MLP's controls are absolute (paper) | acceleration: its
     #   accelerations are offsets from plan_anchor_gain x the ego's present acceleration, so an untrained
     #   head plans about that acceleration held instead of constant speed (planning_head.anchor_controls)

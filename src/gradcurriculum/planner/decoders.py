@@ -22,6 +22,8 @@ from gradcurriculum.planner.layers import CrossAttentionBlock, SelfAttentionBloc
 from gradcurriculum.scenario.contract import DT_S
 from gradcurriculum.scenario.features import constant_acceleration_path
 
+ACCEL_HOLD_S = 1.0  # how long the held_acceleration anchor keeps the present acceleration [s]
+
 
 @dataclass
 class LevelOutput:
@@ -73,14 +75,17 @@ def prediction_anchor(scene: SceneEncoding, num_agents: int, horizon: int, kind:
     present position + v t, so an untrained head already predicts constant velocity and the
     network learns the residual. ``constant_acceleration``: on along the present velocity at the
     present along-track acceleration, stopping at 0 m/s (``scenario.features.constant_acceleration_path``).
+    ``held_acceleration``: the same for at most ``ACCEL_HOLD_S`` (1 s), then at the speed reached, so an
+    agent pulling away from a light or a pedestrian's noisy acceleration does not extrapolate for 8 s.
     """
     xy = scene.agent_xy[:, :num_agents, None, :]  # (B, A, 1, 2)
     if kind == "position":
         return xy.expand(-1, -1, horizon, -1)
     t = DT_S * torch.arange(1, horizon + 1, device=xy.device, dtype=xy.dtype)  # (T,) [s]
-    if kind == "constant_acceleration":
+    if kind in ("constant_acceleration", "held_acceleration"):
+        hold_s = ACCEL_HOLD_S if kind == "held_acceleration" else None
         return constant_acceleration_path(xy[:, :, 0], scene.agent_velocity[:, :num_agents],
-                                          scene.agent_velocity_before[:, :num_agents], t)  # (B, A, T, 2)
+                                          scene.agent_velocity_before[:, :num_agents], t, hold_s)  # (B, A, T, 2)
     return xy + scene.agent_velocity[:, :num_agents, None, :] * t[:, None]  # (B, A, T, 2)
 
 

@@ -53,20 +53,28 @@ def along_track_acceleration(velocity, velocity_before):
     return accel.clip(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)
 
 
-def constant_acceleration_path(position, velocity, velocity_before, times):
+def constant_acceleration_path(position, velocity, velocity_before, times, hold_s: float | None = None):
     """(..., T, 2) [m] an agent moving on along its present velocity's direction at its present
     along-track acceleration, stopping at 0 m/s (no reversing); numpy arrays or torch tensors.
 
     position, velocity (..., 2) [m], [m/s] now; velocity_before (..., 2) [m/s] ``ACCEL_WINDOW`` frames
     earlier; times (T,) [s] after the present. The acceleration is ``along_track_acceleration``. An
-    agent standing still stays (its direction is unknown).
+    agent standing still stays (its direction is unknown). ``hold_s``: the acceleration lasts at most
+    this long [s], and the agent then keeps the speed it reached (None: for the whole horizon).
     """
     speed = ((velocity**2).sum(-1)) ** 0.5  # (...,)
     direction = velocity / speed.clip(min=1e-6)[..., None]  # (..., 2) unit, or 0 when standing
     accel = along_track_acceleration(velocity, velocity_before)  # (...,)
     stop_s = speed / (-accel).clip(min=1e-9)  # (...,) when a braking agent halts; huge when accelerating
-    moving_s = times.clip(max=stop_s[..., None])  # (..., T) time spent moving by each step
-    dist = speed[..., None] * moving_s + 0.5 * accel[..., None] * moving_s**2  # (..., T) [m] along the path
+    if hold_s is None:
+        moving_s = times.clip(max=stop_s[..., None])  # (..., T) time spent moving by each step
+        dist = speed[..., None] * moving_s + 0.5 * accel[..., None] * moving_s**2  # (..., T) [m] along the path
+    else:
+        accel_end_s = stop_s.clip(max=hold_s)  # (...,) when the acceleration ends (a halt, or hold_s)
+        accel_s = times.clip(max=accel_end_s[..., None])  # (..., T) time spent accelerating by each step
+        speed_after = speed + accel * accel_end_s  # (...,) [m/s] then held; 0 after a halt (clipped: rounding)
+        dist = (speed[..., None] * accel_s + 0.5 * accel[..., None] * accel_s**2
+                + speed_after.clip(min=0)[..., None] * (times - accel_s))  # (..., T) [m] along the path
     return position[..., None, :] + direction[..., None, :] * dist[..., None]
 
 
