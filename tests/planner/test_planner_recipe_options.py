@@ -12,6 +12,7 @@ from gradcurriculum.config import load_config
 from gradcurriculum.experiments.grid import GRID_PRESETS, LEARNING_RECIPE
 from gradcurriculum.planner import build_model
 from gradcurriculum.planner.config import PRESETS, PlannerConfig, get_preset
+from gradcurriculum.planner.decoders import ACCEL_HOLD_S
 from gradcurriculum.planner.encoders import HistoryEncoder, PolylineEncoder
 from gradcurriculum.planner.planning_head import PlanningHead
 from gradcurriculum.scenario.contract import DT_S, NEIGHBOR_PAST_CHANNELS, NUM_PAST
@@ -200,11 +201,20 @@ def test_plan_anchor_stays_within_the_control_limits():
         build_model("tiny", plan_anchor_curvature_gain=-0.1)
 
 
-def test_constant_acceleration_anchor_starts_every_mode_where_the_baseline_predicts(batch):
-    from gradcurriculum.planner.baselines import neighbor_constant_acceleration
+@pytest.mark.parametrize(("anchor", "hold_s", "other_hold_s"),
+                         [("constant_acceleration", None, ACCEL_HOLD_S), ("held_acceleration", ACCEL_HOLD_S, None)])
+def test_acceleration_anchors_start_every_mode_where_their_baseline_predicts(batch, anchor, hold_s, other_hold_s):
+    """An untrained head (zeroed output layer) on each acceleration anchor predicts every neighbour
+    where the matching per-neighbour baseline does (its hold, ``decoders.ACCEL_HOLD_S`` for the held
+    one), and not where the other anchor's baseline does."""
+    import numpy as np
 
+    from gradcurriculum.planner.baselines import neighbor_constant_acceleration
+    from gradcurriculum.scenario.features import ACCEL_WINDOW
+
+    batch.neighbors_past[:, :, -1 - ACCEL_WINDOW, 3:5] *= 0.7  # every neighbour speeds up: the hold matters
     torch.manual_seed(0)
-    model = build_model("tiny", prediction_anchor="constant_acceleration").eval()
+    model = build_model("tiny", prediction_anchor=anchor).eval()
     for head in [model.decoder.level0.head, *(lv.head for lv in model.decoder.levels)]:
         torch.nn.init.zeros_(head.trajectory[-1].weight)
     with torch.no_grad():
@@ -212,8 +222,10 @@ def test_constant_acceleration_anchor_starts_every_mode_where_the_baseline_predi
     n = model.config.num_predicted
     arrays = {"neighbors_past": batch.neighbors_past.numpy(),
               "neighbors_past_valid": batch.neighbors_past_valid.numpy()}
-    expected = torch.from_numpy(neighbor_constant_acceleration(arrays, n)).float()  # (B, n, T, 2)
+    expected = torch.from_numpy(neighbor_constant_acceleration(arrays, n, hold_s=hold_s)).float()  # (B, n, T, 2)
+    other = torch.from_numpy(neighbor_constant_acceleration(arrays, n, hold_s=other_hold_s)).float()
     valid = batch.neighbors_valid[:, :n]
+    assert not np.allclose(expected[valid].numpy(), other[valid].numpy(), atol=1e-2)
     for trajectories in out.trajectories:
         for m in range(model.config.modes):
             torch.testing.assert_close(trajectories[:, 1:, m, :, :2][valid], expected[valid], rtol=1e-5, atol=1e-4)
@@ -245,35 +257,7 @@ def test_held_acceleration_path_by_hand(backend):
         args = tuple(torch.from_numpy(a) for a in args)
     got = constant_acceleration_path(*args, hold_s=1.0)
     np.testing.assert_allclose(np.asarray(got), expected, atol=1e-9)
-    # beyond its hold the path is the plain constant-acceleration one up to the hold
+    # up to its hold the path is the plain constant-acceleration one
     plain = constant_acceleration_path(*args)
     np.testing.assert_allclose(np.asarray(plain)[:2, :2], expected[:2, :2], atol=1e-9)
     assert abs(float(plain[0, 2, 0]) - (10 * 3 + 9)) < 1e-9  # held forever: 10 t + t^2 at 3 s
-
-
-def test_held_acceleration_anchor_starts_every_mode_at_the_held_path(batch):
-    """An untrained head (zeroed output layer) on the held anchor predicts every neighbour where the
-    held-acceleration baseline does, and differs from the plain constant-acceleration anchor."""
-    import numpy as np
-
-    from gradcurriculum.planner.baselines import neighbor_constant_acceleration
-    from gradcurriculum.planner.decoders import ACCEL_HOLD_S
-    from gradcurriculum.scenario.features import ACCEL_WINDOW
-
-    batch.neighbors_past[:, :, -1 - ACCEL_WINDOW, 3:5] *= 0.7  # every neighbour speeds up: the hold matters
-    torch.manual_seed(0)
-    model = build_model("tiny", prediction_anchor="held_acceleration").eval()
-    for head in [model.decoder.level0.head, *(lv.head for lv in model.decoder.levels)]:
-        torch.nn.init.zeros_(head.trajectory[-1].weight)
-    with torch.no_grad():
-        out = model(batch)
-    n = model.config.num_predicted
-    arrays = {"neighbors_past": batch.neighbors_past.numpy(),
-              "neighbors_past_valid": batch.neighbors_past_valid.numpy()}
-    expected = torch.from_numpy(neighbor_constant_acceleration(arrays, n, hold_s=ACCEL_HOLD_S)).float()
-    plain = torch.from_numpy(neighbor_constant_acceleration(arrays, n)).float()  # (B, n, T, 2)
-    valid = batch.neighbors_valid[:, :n]
-    assert not np.allclose(expected[valid].numpy(), plain[valid].numpy(), atol=1e-2)  # the hold matters here
-    for trajectories in out.trajectories:
-        for m in range(model.config.modes):
-            torch.testing.assert_close(trajectories[:, 1:, m, :, :2][valid], expected[valid], rtol=1e-5, atol=1e-4)

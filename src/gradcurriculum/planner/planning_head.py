@@ -113,7 +113,7 @@ class PlanningHead(nn.Module):
 
     def forward(self, ego_content: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                 ego_state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """ego_content (B, M, d), route (B, R, P, 3), route_valid (B, R, P), ego_state (B, 5).
+        """ego_content (B, M, d), route (B, R, P, 3), route_valid (B, R, P), ego_state (B, 6).
 
         Returns plan (B, T, 3) and the clipped controls (B, T, 2).
         """
