@@ -19,7 +19,8 @@ memory stays bounded however slowly the caller consumes; ``shared`` is sent once
 store, or each pool worker's initializer) and handed to every call as ``fn(item, shared)``;
 ``retries`` re-runs a job that raised, and a job that keeps failing raises ``TaskFailed`` naming
 its index. ``torch_threads`` fixes each task's intra-op threads, so a deterministic ``fn`` gives
-bit-identical results on either backend.
+bit-identical results on either backend. Every worker starts with ``runtime.tune_malloc()``: a
+fresh process (Ray's, a spawned pool's) otherwise maps and unmaps its tensors' memory on every call.
 """
 
 from __future__ import annotations
@@ -61,6 +62,14 @@ def _call(fn: Callable, torch_threads: int | None, retries: int, item, shared=_N
                 raise
 
 
+def _call_in_ray_worker(fn: Callable, torch_threads: int | None, retries: int, item, shared=_NO_SHARED):
+    """``_call`` as a Ray task: Ray's workers are fresh processes, tuned on their first task."""
+    from gradcurriculum.runtime import tune_malloc
+
+    tune_malloc()
+    return _call(fn, torch_threads, retries, item, shared)
+
+
 def _torch_threads() -> int:
     import torch
 
@@ -68,15 +77,18 @@ def _torch_threads() -> int:
 
 
 def _init_worker(has_shared: bool, shared) -> None:
-    """A pool worker's start: SIGTERM back to its default, and the map's ``shared`` value.
+    """A pool worker's start: SIGTERM back to its default, malloc tuned, and the map's ``shared`` value.
 
     ``Pool.terminate`` stops workers with SIGTERM. A forked worker inherits the parent's Python
     handlers, and a handler that only records the signal (Lightning's trainer installs one) leaves an
     idle worker waiting on the task queue forever, and the parent joining it: the suite hung so."""
     import signal
 
+    from gradcurriculum.runtime import tune_malloc
+
     global _WORKER_SHARED
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    tune_malloc()
     if has_shared:
         _WORKER_SHARED = shared
 
@@ -127,7 +139,7 @@ def task_map(backend: str = "local", workers: int = 1, address: str | None = Non
 
             def imap(fn, items):
                 remote = ray.remote(num_cpus=cpus_per_task, num_gpus=gpus_per_task, max_retries=retries,
-                                    retry_exceptions=retries > 0)(_call)
+                                    retry_exceptions=retries > 0)(_call_in_ray_worker)
                 extra = () if shared_ref is _NO_SHARED else (shared_ref,)
                 submit = functools.partial(_submit_ray, remote, fn, torch_threads, extra)
                 yield from _ordered(submit, ray.get, items, window, retries + 1)

@@ -26,6 +26,9 @@ for verbs in (training.app, experiments.app, closedloop.app):
 
 
 def main() -> None:  # pragma: no cover - console entry point
+    from gradcurriculum.runtime import tune_malloc
+
+    tune_malloc()  # fewer page faults per training step or scored batch (see runtime.py)
     app(prog_name="gradcurriculum")
 
 

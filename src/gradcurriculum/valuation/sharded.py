@@ -99,7 +99,7 @@ def _normalised(obj):
 
 
 def _import_scoring() -> None:
-    """A Ray worker's warm-up: the scoring modules (torch, and lightning through ``training``: about
+    """A Ray worker's warm-up: the scoring modules (torch and the planner: about
     3 s on a 2-CPU machine) load while the driver computes g_val, not inside the first shard."""
     import gradcurriculum.valuation.loss
     import gradcurriculum.valuation.tracin  # noqa: F401
