@@ -10,6 +10,10 @@ Both take forward + per-scenario loss + backward + clip + AdamW on the same real
 batch, and are timed step by step in alternation, so a change in machine load hits both alike.
 Medians are reported; the ratio of the medians is the speed-up. Prints a table and writes
 benchmarks/results/train_step.json.
+
+The process first fixes glibc's malloc thresholds, as every ``gradcurriculum`` process and worker
+does (``runtime.tune_malloc``); ``--no-tune-malloc`` measures glibc's defaults instead (it cannot be
+undone inside a process, so compare two runs).
 """
 
 from __future__ import annotations
@@ -37,7 +41,13 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--no-tune-malloc", dest="tune_malloc", action="store_false",
+                   help="keep glibc's default malloc thresholds (the package's processes fix them)")
     args = p.parse_args()
+    if args.tune_malloc:
+        from gradcurriculum.runtime import tune_malloc
+
+        tune_malloc()
     torch.set_num_threads(args.threads)
     batch = random_batch(args.batch_size, seed=0)
     rows = []
@@ -64,6 +74,7 @@ def main() -> None:
     from gradcurriculum.io import write_json_atomic
 
     write_json_atomic(RESULTS, {"rows": rows, "variants": VARIANTS, "threads": args.threads,
+                                "tune_malloc": args.tune_malloc,
                                 "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(),
                                             "processor": platform.processor(), "load_avg": os.getloadavg()}})
     print(f"wrote {RESULTS}")
