@@ -117,7 +117,7 @@ def test_baselines_are_written_once_per_store_and_are_not_methods(finished, stor
     _, result = finished
     b = pd.read_parquet(result.out / "baselines.parquet")
     assert list(b.columns) == ["baseline", "metric", "value"]
-    assert set(b["baseline"]) == {"constant_velocity", "constant_acceleration", "ridge"}
+    assert set(b["baseline"]) == {"constant_velocity", "constant_acceleration", "route_following", "ridge"}
     assert set(b["metric"]) == {"plan_ade", "plan_fde", "plan_ahe", "plan_fhe", "pred_ade", "pred_fde",
                                 "pred_ade_top", "pred_fde_top"}
     doc = json.loads((result.out / "baselines" / "metrics.json").read_text())
@@ -339,7 +339,7 @@ def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finishe
     assert 0 <= r["cls_nr"] <= 100 and 0 <= r["collision_rate_r"] <= 1
     b = result.baselines.set_index(["baseline", "metric"])["value"]
     closed = ["cls_nr", "cls_r", "collision_rate_nr", "collision_rate_r", "progress_nr", "progress_r"]
-    for name in ("constant_velocity", "constant_acceleration", "ridge"):
+    for name in ("constant_velocity", "constant_acceleration", "route_following", "ridge"):
         assert all(np.isfinite(b[name, m]) for m in closed), name
     cv = evaluate_closed_loop(None, data, planner="constant-velocity", agents="reactive", horizon_s=2.0, limit=2,
                               progress=False, replan_every=cfg.closed_loop_replan_every).aggregate

@@ -248,7 +248,7 @@ def test_a_store_without_a_training_split_gets_the_unfitted_baselines(tmp_path):
 
     store = ScenarioStore(write_store(tmp_path / "val_only", make_items(4, seed=2, split="val")))
     results, info = evaluate_baselines(store)
-    assert set(results) == {"constant_velocity", "constant_acceleration"}
+    assert set(results) == {"constant_velocity", "constant_acceleration", "route_following"}
     assert "has 0 scenarios" in info["skipped"]["ridge"] and "train" in info["skipped"]["ridge"]
     # the straight_scene ego drives at constant velocity: the CV baseline is exact up to float32
     assert results["constant_velocity"]["plan_ade"] < 1e-3 and results["constant_velocity"]["num_scenarios"] == 4

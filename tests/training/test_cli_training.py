@@ -69,7 +69,7 @@ def check_baselines_beside_the_checkpoint(ckpt, store_dir, res, tmp_path):
     from gradcurriculum.scenario.store import ScenarioStore, write_store
     from scenes import make_items
 
-    assert set(res["baselines"]) == {"constant_velocity", "constant_acceleration", "ridge"}
+    assert set(res["baselines"]) == {"constant_velocity", "constant_acceleration", "route_following", "ridge"}
     val = ScenarioStore(store_dir).gather(ScenarioStore(store_dir).rows("val"))
     t = 0.1 * np.arange(1, 81)
     v = val["ego_past"][:, -1, 3:5].astype(np.float64)  # (B, 2) present velocity
@@ -81,8 +81,8 @@ def check_baselines_beside_the_checkpoint(ckpt, store_dir, res, tmp_path):
     lines = r.output.splitlines()
     head = next(i for i, ln in enumerate(lines) if "planADE [m]" in ln)
     assert all(c in lines[head] for c in ("planFDE [m]", "predADE (release) [m]", "predADE top [m]"))
-    rows = {ln.split()[0]: ln for ln in lines[head + 1 : head + 5]}
-    assert list(rows) == ["checkpoint", "constant_velocity", "constant_acceleration", "ridge"]
+    rows = {ln.split()[0]: ln for ln in lines[head + 1 : head + 6]}
+    assert list(rows) == ["checkpoint", "constant_velocity", "constant_acceleration", "route_following", "ridge"]
     assert f"{res['plan_ade']:.3f}" in rows["checkpoint"]
     assert f"{res['baselines']['constant_velocity']['plan_ade']:.3f}" in rows["constant_velocity"]
     assert "present velocity held for 8 s" in rows["constant_velocity"] and "lambda by 5-fold CV" in rows["ridge"]

@@ -56,7 +56,7 @@ def test_fast_engines_match_loop_with_the_recipe_network_options(vstore, engine)
 
     options = {o.split("=")[0].removeprefix("planner_overrides."): o.split("=")[1]
                for o in LEARNING_RECIPE if o.startswith("planner_overrides.")}
-    assert options["plan_anchor"] == "acceleration"
+    assert options["plan_anchor"] == "route"  # (its curvature loop steps through data only)
     kwargs = {k: (v == "true" if v in ("true", "false") else float(v) if k.endswith("scale") or k == "dropout" else v)
               for k, v in options.items()}
     torch.manual_seed(0)

@@ -32,7 +32,8 @@ def evaluate_closed_loop_cmd(
     address: str = ADDRESS,
     device: str = DEVICE,
     planner: str = typer.Option("gameformer", "--planner", help="gameformer | expert | constant-velocity | "
-                                "constant-acceleration | ridge (without --ckpt: fitted on the store's train split)."),
+                                "constant-acceleration | route-following | ridge (without --ckpt: fitted on "
+                                "the store's train split)."),
     replan_every: int = typer.Option(1, "--replan-every", min=1, help="Re-plan every N 0.1-s steps (1: every step)."),
     rows_out: Path = typer.Option(None, "--rows", help="Write the per-scenario rows here (.parquet or .csv)."),
     as_json: bool = typer.Option(False, "--json", help="Print the aggregate as JSON."),

@@ -133,7 +133,7 @@ def evaluate_closed_loop(ckpt_or_planner, data_dir: str | Path, split: str = "va
                          address: str | None = None, device: str | torch.device = "cpu") -> ClosedLoopResult:
     """Closed-loop evaluation of a checkpoint (path), a GameFormer network or a ``Planner`` on a store.
 
-    ``planner="expert"`` / ``"constant-velocity"`` / ``"constant-acceleration"`` evaluate a
+    ``planner="expert"`` / ``"constant-velocity"`` / ``"constant-acceleration"`` / ``"route-following"`` evaluate a
     reference planner instead (the checkpoint argument must then be None: it would be recorded
     but not used); ``planner="ridge"``
     the ridge baseline, from a ``RidgeModel`` or a ridge ``.npz`` path in the checkpoint

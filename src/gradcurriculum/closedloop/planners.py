@@ -22,6 +22,7 @@ from gradcurriculum.planner.baselines import (
     constant_acceleration_plan,
     constant_velocity_plan,
     fit_ridge_on_split,
+    route_following_plan,
 )
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_NEIGHBORS
@@ -126,6 +127,15 @@ class ConstantAccelerationPlanner:
         return constant_acceleration_plan(batch_arrays(batch))
 
 
+class RouteFollowingPlanner:
+    """The recipe's plan anchor alone: steering onto the route (``planner.baselines.route_following_plan``)."""
+
+    name = "route-following"
+
+    def plan(self, batch: ScenarioBatch, context: PlanContext | None = None) -> np.ndarray:
+        return route_following_plan(batch_arrays(batch))
+
+
 class RidgePlanner:
     """A fitted ridge regression of the residual over constant velocity (``planner.baselines.RidgeModel``)."""
 
@@ -158,8 +168,8 @@ class RidgePlanner:
 
 PLANNERS = {"gameformer": GameFormerPlanner, "expert": ExpertReplayPlanner,
             "constant-velocity": ConstantVelocityPlanner, "constant-acceleration": ConstantAccelerationPlanner,
-            "ridge": RidgePlanner}
-UNFITTED_REFERENCES = ("expert", "constant-velocity", "constant-acceleration")  # built from nothing
+            "route-following": RouteFollowingPlanner, "ridge": RidgePlanner}
+UNFITTED_REFERENCES = ("expert", "constant-velocity", "constant-acceleration", "route-following")  # from nothing
 
 
 def baseline_planners(ridge: RidgeModel | None = None) -> dict[str, Planner]:
@@ -168,7 +178,8 @@ def baseline_planners(ridge: RidgeModel | None = None) -> dict[str, Planner]:
     ``ridge`` (a fitted ``RidgeModel``) adds the ridge; without it the ridge is left out.
     """
     out: dict[str, Planner] = {"constant_velocity": ConstantVelocityPlanner(),
-                               "constant_acceleration": ConstantAccelerationPlanner()}
+                               "constant_acceleration": ConstantAccelerationPlanner(),
+                               "route_following": RouteFollowingPlanner()}
     if ridge is not None:
         out["ridge"] = RidgePlanner(ridge)
     return out

@@ -8,11 +8,14 @@ compare one to one.
 
 - ``constant_velocity``: the present body-frame velocity vector, held for 8 s (a straight line).
 - ``constant_acceleration``: present speed, longitudinal acceleration and yaw rate held (unicycle, no reversing).
+- ``route_following``: the learning recipe's plan anchor alone (``plan_anchor=route``): 0.75 x the
+  present acceleration, steering onto the route (``planning_head.route_curvature``), i.e. what an
+  untrained planner of the recipe plans; the bar for what its network learned on top.
 - ``ridge``: closed-form ridge regression of the residual over constant velocity from crude
   features (ego past, route-lane points, neighbours' present states, lane lights); lambda
   chosen by k-fold cross-validation of planADE on the training split only.
 
-All three are deterministic; only ``ridge`` is fitted, and only on the rows it is given.
+All are deterministic; only ``ridge`` is fitted, and only on the rows it is given.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from gradcurriculum.scenario.features import (
     ACCEL_WINDOW,
     MAX_ACCEL_MPS2,
     constant_acceleration_path,
+    ego_present_state,
     present_yaw_rate,
     wrap_angle,
 )
@@ -87,6 +91,23 @@ def constant_acceleration_plan(arrays: Arrays) -> np.ndarray:
     out[..., 1] = np.cumsum(chord * np.sin(mid), axis=-1)
     out[..., 2] = wrap_angle(yaw[:, 1:])
     return out
+
+
+def route_following_plan(arrays: Arrays) -> np.ndarray:
+    """(B, T, 3): the recipe's plan anchor (``PlannerConfig`` defaults: plan_anchor_gain of the present
+    acceleration, steering onto the route with time constant plan_anchor_route_tau_s), rolled out by
+    the planning head's own unicycle; the same functions the network's anchor runs."""
+    from gradcurriculum.planner.config import PlannerConfig
+    from gradcurriculum.planner.planning_head import anchor_controls, route_curvature, unicycle_rollout
+
+    cfg = PlannerConfig()
+    state = ego_present_state(torch.from_numpy(np.asarray(arrays["ego_past"], dtype=np.float64)))  # (B, 6)
+    accel = anchor_controls(state, cfg.plan_anchor_gain)[:, 0, 0]  # (B,)
+    route = torch.from_numpy(np.asarray(arrays["route_lanes"], dtype=np.float64))  # (B, R, P, 3)
+    valid = torch.from_numpy(np.asarray(arrays["route_lanes_valid"], dtype=bool))  # (B, R, P)
+    curvature = route_curvature(state, accel, route, valid, cfg.plan_anchor_route_tau_s, NUM_FUTURE)  # (B, T)
+    plan, _ = unicycle_rollout(torch.stack([accel[:, None].expand_as(curvature), curvature], dim=-1), state)
+    return plan.numpy()
 
 
 def neighbor_constant_velocity(arrays: Arrays, num_predicted: int = NUM_PREDICTED) -> np.ndarray:
@@ -346,6 +367,9 @@ BASELINES: dict[str, BaselineSpec] = {
     "constant_acceleration": BaselineSpec(
         "constant_acceleration", "present speed, acceleration and yaw rate held (unicycle); neighbours: "
         "present along-track acceleration held, stopping at 0 m/s"),
+    "route_following": BaselineSpec(
+        "route_following", "the recipe's plan anchor alone: 0.75 x the present acceleration, steering onto "
+        "the route lane ahead; neighbours: constant acceleration"),
     "ridge": BaselineSpec(
         "ridge", "ridge regression of the residual over constant velocity, lambda by 5-fold CV on train"),
 }
@@ -356,6 +380,8 @@ def plan_function(name: str, ridge: RidgeModel | None = None) -> Callable[[Array
         return constant_velocity_plan
     if name == "constant_acceleration":
         return constant_acceleration_plan
+    if name == "route_following":
+        return route_following_plan
     if name == "ridge":
         if ridge is None:
             raise ValueError("the ridge baseline needs a fitted RidgeModel")
@@ -364,9 +390,12 @@ def plan_function(name: str, ridge: RidgeModel | None = None) -> Callable[[Array
 
 
 def prediction_function(name: str) -> Callable[[Arrays, int], np.ndarray]:
-    """How a baseline predicts the neighbours: constant acceleration for ``constant_acceleration``,
-    constant velocity for the others (the ridge regresses only the ego's plan)."""
-    return neighbor_constant_acceleration if name == "constant_acceleration" else neighbor_constant_velocity
+    """How a baseline predicts the neighbours: constant acceleration for ``constant_acceleration`` and
+    ``route_following`` (the recipe's prediction anchor), constant velocity for the others (the ridge
+    regresses only the ego's plan)."""
+    if name in ("constant_acceleration", "route_following"):
+        return neighbor_constant_acceleration
+    return neighbor_constant_velocity
 
 
 def baseline_output(arrays: Arrays, plan: np.ndarray, num_predicted: int = NUM_PREDICTED,

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
 
 PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration", "held_acceleration")
-PLAN_ANCHORS = ("zero", "acceleration")
+PLAN_ANCHORS = ("zero", "acceleration", "route")
 SPEED_FLOORS = ("clamp", "straight_through")  # planning_head.unicycle_rollout: how the floor at 0 m/s differentiates
 
 
@@ -51,10 +51,14 @@ class PlannerConfig:
     #   held_acceleration: the same for at most 1 s, then at the speed reached (decoders.ACCEL_HOLD_S)
     plan_anchor: str = "zero"  # zero: the planning MLP's controls are absolute (paper) | acceleration: its
     #   accelerations are offsets from plan_anchor_gain x the ego's present acceleration, so an untrained
-    #   head plans about that acceleration held instead of constant speed (planning_head.anchor_controls)
+    #   head plans about that acceleration held instead of constant speed (planning_head.anchor_controls) |
+    #   route: the same accelerations, and curvatures that steer at a point ahead on the nearest route lane
+    #   step by step (planning_head.route_curvature), so an untrained head follows its route
     plan_anchor_gain: float = 0.75  # share of the present acceleration the anchor holds (below 1, so a
     #   planner driving on its own outputs in closed loop settles instead of integrating its residuals)
     plan_anchor_curvature_gain: float = 0.0  # share of the present curvature (yaw rate / speed) it holds
+    plan_anchor_route_tau_s: float = 0.3  # route: time constant [s] of the steering (chosen on the training
+    #   splits of both engines, untrained: 0.3-0.5 s within 0.03 m of each other)
     speed_floor: str = "clamp"  # SPEED_FLOORS: clamp (paper: no gradient below 0 m/s) |
     #   straight_through (the same plans; the gradient passes the floor, so a plan stuck at standstill has one)
 
@@ -75,6 +79,11 @@ class PlannerConfig:
                 raise ValueError(f"{name} must be in [0, 1], got {getattr(self, name)}")
         if self.plan_anchor not in PLAN_ANCHORS:
             raise ValueError(f"plan_anchor must be one of {PLAN_ANCHORS}, got {self.plan_anchor!r}")
+        if self.plan_anchor == "route" and self.plan_anchor_curvature_gain:
+            raise ValueError("plan_anchor=route sets the curvature anchor from the route; plan_anchor_curvature_gain "
+                             f"must be 0 with it, got {self.plan_anchor_curvature_gain}")
+        if self.plan_anchor_route_tau_s <= 0:
+            raise ValueError(f"plan_anchor_route_tau_s must be > 0 [s], got {self.plan_anchor_route_tau_s}")
         if self.speed_floor not in SPEED_FLOORS:
             raise ValueError(f"speed_floor must be one of {SPEED_FLOORS}, got {self.speed_floor!r}")
         if not 0.0 <= self.dropout < 1.0:

@@ -25,7 +25,7 @@ from gradcurriculum.scenario.contract import (
     NEIGHBOR_PAST_CHANNELS,
     POLYLINE_CHANNELS,
 )
-from gradcurriculum.scenario.features import ACCEL_WINDOW, along_track_acceleration, present_yaw_rate
+from gradcurriculum.scenario.features import ACCEL_WINDOW, ego_present_state
 
 # Fixed divisors per input channel when ``input_normalization`` is on: positions in units of 20 m,
 # speeds of 10 m/s, accelerations of 2 m/s^2, sizes of 5 m, so every input is O(1). Raw inputs of
@@ -197,9 +197,7 @@ class SceneEncoder(nn.Module):
         velocity_before = torch.cat([ego[:, None, before, 3:5], neighbors[:, :, before, 3:5]], dim=1)  # (B, 1 + N, 2)
         observed = torch.cat([ego_valid, batch.neighbors_past_valid[:, :, before]], dim=1)  # (B, 1 + N)
         velocity_before = torch.where(observed[..., None], velocity_before, velocity)
-        # (B, 6) x, y, heading, vx (the speed is the body-frame vx), acceleration and yaw rate over the last 0.5 s
-        accel = along_track_acceleration(velocity[:, 0], velocity_before[:, 0])  # (B,)
-        ego_state = torch.cat([ego[:, -1, :4], accel[:, None], present_yaw_rate(ego[..., 2])[:, None]], dim=-1)
+        ego_state = ego_present_state(ego)  # (B, 6) x, y, heading, speed, acceleration, yaw rate
         route_valid = batch.route_lanes_valid
         route = torch.where(route_valid[..., None], batch.route_lanes.to(dtype), 0.0)  # (B, R, P, 3)
         return SceneEncoding(x, valid, present, agent_valid, velocity, velocity_before, ego_state, route, route_valid)

@@ -78,6 +78,17 @@ def constant_acceleration_path(position, velocity, velocity_before, times, hold_
     return position[..., None, :] + direction[..., None, :] * dist[..., None]
 
 
+def ego_present_state(ego_past):
+    """(B, 6) x, y [m], heading [rad], speed (the body-frame vx) [m/s], along-track acceleration over
+    the last 0.5 s [m/s^2] and yaw rate [rad/s], from ego_past (B, Tp, 7) (torch): what the planning
+    head rolls out from and its anchors start at."""
+    import torch
+
+    now = ego_past[:, -1]  # (B, 7)
+    accel = along_track_acceleration(now[:, 3:5], ego_past[:, -1 - ACCEL_WINDOW, 3:5])  # (B,)
+    return torch.cat([now[:, :4], accel[:, None], present_yaw_rate(ego_past[..., 2])[:, None]], dim=-1)
+
+
 def present_yaw_rate(headings):
     """(...,) [rad/s] mean yaw rate over the last ``YAW_RATE_WINDOW`` frames of headings (..., Tp) [rad],
     clipped to +-``MAX_YAW_RATE_RPS``; numpy arrays or torch tensors."""

@@ -77,15 +77,17 @@ class GridConfig:
 
 # The recipe that makes the small planners learn within CPU budgets (measured in the closing notes of
 # the planner-learning issue; each is a documented config field, and `paper` sets none of them):
-# inputs in O(1) units; the plan's accelerations as residuals over 0.75 x the ego's present one and
-# the predictions as residuals over each agent's constant-acceleration path (an untrained planner then
-# starts near the constant-acceleration baseline instead of constant velocity); curvature outputs in
+# inputs in O(1) units; the plan's accelerations as residuals over 0.75 x the ego's present one, its
+# curvatures as residuals over steering onto the route (plan_anchor=route: an untrained planner then
+# follows its lane; demo store, 3 seeds: planADE 2.59 m against 3.52 with the acceleration anchor alone,
+# closed loop CLS-NR 72.9 against 37.2, seed 3407), and the predictions as residuals over each agent's
+# constant-acceleration path (an untrained planner then predicts that baseline); curvature outputs in
 # units of 0.01 1/m (raw curvature outputs were the largest single cause of slow learning); no dropout
 # (short runs underfit; dropout's mask draws were also 20 % of a CPU step); cosine LR with warm-up;
 # the planning terms weighted 3x against the 2 x 11 prediction terms; clipping at 1.
 LEARNING_RECIPE = [
     "planner_overrides.input_normalization=true", "planner_overrides.prediction_anchor=constant_acceleration",
-    "planner_overrides.plan_anchor=acceleration",
+    "planner_overrides.plan_anchor=route",
     "planner_overrides.curvature_output_scale=0.01", "planner_overrides.dropout=0.0",
     "lr_schedule=cosine", "plan_loss_weight=3.0", "grad_clip=1.0",
 ]
