@@ -4,8 +4,10 @@
     python benchmarks/bench_train_step.py --presets tiny --threads 2 --iters 20
 
 before = what every preset trained with until the recipe: dropout 0.1, AdamW's for-loop kernel
-(torch's CPU default). after = the ``demo`` / ``cpu`` grid recipe: dropout 0 (on a CPU the
-dropout masks' random draws are about a fifth of a tiny-preset step), AdamW's fused kernel.
+(torch's CPU default), no anchors. after = the ``demo`` / ``cpu`` grid recipe's network and step
+(``LEARNING_RECIPE``'s planner options: dropout 0, on a CPU the dropout masks' random draws are
+about a fifth of a tiny-preset step; the plan and prediction anchors, the route anchor's 80-step
+steering loop among them), AdamW's fused kernel.
 Both take forward + per-scenario loss + backward + clip + AdamW on the same real-shaped random
 batch, and are timed step by step in alternation, so a change in machine load hits both alike.
 Medians are reported; the ratio of the medians is the speed-up. Prints a table and writes
@@ -31,7 +33,16 @@ from gradcurriculum.planner import build_model
 from gradcurriculum.planner.testing import random_batch
 
 RESULTS = Path(__file__).resolve().parent / "results" / "train_step.json"
-VARIANTS = {"before": {"dropout": 0.1, "fused": False}, "after": {"dropout": 0.0, "fused": True}}
+def recipe_planner_options() -> dict:
+    """The planner options the demo / cpu grid presets train with (typed, as ``gradcurriculum train`` parses them)."""
+    from gradcurriculum.config import load_config
+    from gradcurriculum.experiments.grid import GRID_PRESETS
+
+    return dict(load_config("paper", [*GRID_PRESETS["demo"]["train"], "data=d", "out=o"]).planner_overrides)
+
+
+VARIANTS = {"before": {"planner": {"dropout": 0.1}, "fused": False},
+            "after": {"planner": recipe_planner_options(), "fused": True}}
 
 
 def main() -> None:
@@ -56,7 +67,7 @@ def main() -> None:
         steps = {}
         for k, v in VARIANTS.items():
             torch.manual_seed(0)
-            model = build_model(preset, dropout=v["dropout"]).train()
+            model = build_model(preset, **v["planner"]).train()
             steps[k] = make_step(model, batch, model, fused=v["fused"], clip=1.0)
         times = {k: [] for k in steps}
         for i in range(args.warmup + iters):

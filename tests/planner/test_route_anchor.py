@@ -28,7 +28,7 @@ def state(yaw=0.0, speed=10.0, accel=0.0, x=0.0, y=0.0):
 
 def test_on_its_route_the_ego_holds_a_straight_line():
     route, valid = straight_route()
-    k = route_curvature(state(), torch.zeros(1), route, valid, tau_s=0.3, horizon=T)
+    k = route_curvature(state(), torch.zeros(1), route, valid, tau_s=0.5, horizon=T)
     assert k.shape == (1, T) and k.abs().max() == 0.0
 
 
@@ -36,7 +36,7 @@ def test_the_anchor_aims_ahead_on_the_lane_and_comes_back_to_it():
     # A straight route along x, the ego at 10 m/s: the aim is the nearest route point moved 5 m
     # (10 m/s x 0.5 s) along the lane; curvature = heading error to the aim / (speed x tau).
     route, valid = straight_route()
-    tau = 0.3
+    tau = 0.5
     turned = route_curvature(state(yaw=0.1), torch.zeros(1), route, valid, tau, T)  # heading 0.1 rad off
     assert turned[0, 0].item() == pytest.approx(-0.1 / (10.0 * tau), rel=1e-4)  # aim (5, 0) dead ahead of the lane
     ego = state(y=1.0)  # 1 m to the left of the lane, parallel to it
@@ -45,7 +45,7 @@ def test_the_anchor_aims_ahead_on_the_lane_and_comes_back_to_it():
     assert k[0, 0].item() == pytest.approx(math.atan2(-1.0, 5.0) / (10.0 * tau), rel=1e-3)
     plan, _ = unicycle_rollout(torch.stack([torch.zeros(1, T), k], dim=-1), ego)
     assert plan[0, -1, 1].abs() < 0.05 and plan[0, -1, 2].abs() < 0.01, "back on the lane, heading along it"
-    assert plan[0, :, 1].min() > -0.3, "without swinging far past it"
+    assert plan[0, :, 1].min() > -0.4, "overshooting the 1 m offset by less than 0.4 m (curvature held 0.5 s)"
 
 
 def test_far_or_invalid_route_points_steer_nothing():
@@ -53,9 +53,9 @@ def test_far_or_invalid_route_points_steer_nothing():
     far = route.clone()
     far[..., 0] += 6.0  # ... 6 m to the east, beyond the 5 m capture distance, all 80 steps
     slow = state(speed=0.0)  # standing: it stays at the origin
-    assert route_curvature(slow, torch.zeros(1), far, valid, 0.4, T).abs().max() == 0.0
-    assert route_curvature(slow, torch.zeros(1), route, torch.zeros_like(valid), 0.4, T).abs().max() == 0.0
-    near = route_curvature(slow, torch.zeros(1), route, valid, 0.4, T)
+    assert route_curvature(slow, torch.zeros(1), far, valid, 0.5, T).abs().max() == 0.0
+    assert route_curvature(slow, torch.zeros(1), route, torch.zeros_like(valid), 0.5, T).abs().max() == 0.0
+    near = route_curvature(slow, torch.zeros(1), route, valid, 0.5, T)
     assert near[0, 0] == pytest.approx(MAX_CURVATURE_PER_M)  # error pi/2 at (at least) 1 m/s: the limit
 
 
@@ -67,7 +67,7 @@ def test_the_anchor_follows_a_circular_route():
     pts = torch.stack([radius * torch.sin(angle), radius - radius * torch.cos(angle), angle], dim=-1)
     route, valid = pts[None, None], torch.ones(1, 1, n, dtype=torch.bool)
     ego = state(speed=5.0)
-    k = route_curvature(ego, torch.zeros(1), route, valid, tau_s=0.3, horizon=T)
+    k = route_curvature(ego, torch.zeros(1), route, valid, tau_s=0.5, horizon=T)
     controls = torch.stack([torch.zeros(1, T), k], dim=-1)  # (1, T, 2)
     plan, _ = unicycle_rollout(controls, ego)
     off_circle = ((plan[0, :, 0] ** 2 + (plan[0, :, 1] - radius) ** 2).sqrt() - radius).abs()
@@ -87,7 +87,7 @@ def test_an_untrained_route_anchored_head_plans_the_anchor(batch):
         out = model(batch)
         scene = model.encoder(batch)
     expected_k = route_curvature(scene.ego_state, 0.75 * scene.ego_state[:, 4].clamp(-5, 5), scene.route_lanes,
-                                 scene.route_valid, 0.3, T)
+                                 scene.route_valid, 0.5, T)
     torch.testing.assert_close(out.controls[..., 1], expected_k.clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M))
     torch.testing.assert_close(out.controls[..., 0], (0.75 * scene.ego_state[:, 4:5].clamp(-5, 5)).expand(-1, T))
     assert out.controls[..., 1].abs().max() > 0, "the test batch has routes to turn onto"
@@ -101,7 +101,7 @@ def test_route_anchor_options_are_checked():
     with pytest.raises(ValueError, match="plan_anchor_curvature_gain"):
         build_model("tiny", plan_anchor="route", plan_anchor_curvature_gain=0.5)
     with pytest.raises(ValueError, match="plan_anchor_route_tau_s"):
-        build_model("tiny", plan_anchor="route", plan_anchor_route_tau_s=0.0)
+        build_model("tiny", plan_anchor="route", plan_anchor_route_tau_s=0.3)
 
 
 def test_the_route_following_baseline_is_what_an_untrained_recipe_planner_plans(batch):

@@ -57,8 +57,9 @@ class PlannerConfig:
     plan_anchor_gain: float = 0.75  # share of the present acceleration the anchor holds (below 1, so a
     #   planner driving on its own outputs in closed loop settles instead of integrating its residuals)
     plan_anchor_curvature_gain: float = 0.0  # share of the present curvature (yaw rate / speed) it holds
-    plan_anchor_route_tau_s: float = 0.3  # route: time constant [s] of the steering (chosen on the training
-    #   splits of both engines, untrained: 0.3-0.5 s within 0.03 m of each other)
+    plan_anchor_route_tau_s: float = 0.5  # route: time constant [s] of the steering, at least its 0.5 s period
+    #   (planning_head.ROUTE_STEER_STEPS; on the training splits of both engines, untrained, 0.3-0.5 s with
+    #   re-aiming every step were within 0.03 m of each other)
     speed_floor: str = "clamp"  # SPEED_FLOORS: clamp (paper: no gradient below 0 m/s) |
     #   straight_through (the same plans; the gradient passes the floor, so a plan stuck at standstill has one)
 
@@ -82,8 +83,9 @@ class PlannerConfig:
         if self.plan_anchor == "route" and self.plan_anchor_curvature_gain:
             raise ValueError("plan_anchor=route sets the curvature anchor from the route; plan_anchor_curvature_gain "
                              f"must be 0 with it, got {self.plan_anchor_curvature_gain}")
-        if self.plan_anchor_route_tau_s <= 0:
-            raise ValueError(f"plan_anchor_route_tau_s must be > 0 [s], got {self.plan_anchor_route_tau_s}")
+        if self.plan_anchor_route_tau_s < 0.5:  # planning_head.ROUTE_STEER_STEPS x DT_S: no overshoot
+            raise ValueError(f"plan_anchor_route_tau_s must be >= 0.5 s, the anchor's steering period; got "
+                             f"{self.plan_anchor_route_tau_s}")
         if self.speed_floor not in SPEED_FLOORS:
             raise ValueError(f"speed_floor must be one of {SPEED_FLOORS}, got {self.speed_floor!r}")
         if not 0.0 <= self.dropout < 1.0:

@@ -48,47 +48,59 @@ def anchor_controls(ego_state: torch.Tensor, gain: float, curvature_gain: float 
 
 ROUTE_CAPTURE_M = 5.0  # [m] route points farther than this from the anchor path steer nothing
 ROUTE_LOOKAHEAD_S, ROUTE_LOOKAHEAD_MIN_M = 0.5, 2.0  # the aim point: speed x 0.5 s ahead, at least 2 m
+ROUTE_STEER_STEPS = 5  # the anchor re-aims every 5 steps (0.5 s) and holds its curvature in between
 
 
 def route_curvature(ego_state: torch.Tensor, accel: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
                     tau_s: float, horizon: int, dt: float = DT_S) -> torch.Tensor:
     """(B, T) curvatures [1/m] that keep turning the ego onto its route: ``plan_anchor=route``.
 
-    A unicycle starts at the present state (ego_state (B, 6)) and holds ``accel`` (B,) [m/s^2],
-    stopping at 0 m/s. At each step it aims at a point ahead on its route: the nearest valid
-    route-lane point (route (B, R, P, 3) x, y, heading; route_valid (B, R, P)) moved along that
-    point's heading by the look-ahead (speed x ROUTE_LOOKAHEAD_S, at least ROUTE_LOOKAHEAD_MIN_M).
-    The heading error to the aim decays with time constant ``tau_s``: curvature = error / (speed x
-    tau), the speed at least 1 m/s, within the curvature limit. So the path turns with the lane and
-    comes back to it from a sideways offset; no route point within ROUTE_CAPTURE_M: curvature 0.
-    The inputs are data, so it adds no parameter and no tangent, and in closed loop it steers the ego
-    back to its route instead of holding what it did last. Untrained (the MLP's offsets 0), gain 0.75,
-    on the training splits: 3.41 m planADE on the demo store and 4.61 m on SUMO, against 4.13 and
-    4.81 m on their validation splits for the acceleration anchor alone.
+    A unicycle starts at the present state (ego_state (B, 6)) and holds ``accel`` (B,) [m/s^2]
+    (its speed as the rollout's: v0 + a t, at least 0). Every ROUTE_STEER_STEPS steps it aims at a
+    point ahead on its route: the nearest valid route-lane point (route (B, R, P, 3) x, y, heading;
+    route_valid (B, R, P)) moved along that point's heading by the look-ahead (speed x
+    ROUTE_LOOKAHEAD_S, at least ROUTE_LOOKAHEAD_MIN_M), and holds, until the next aim, the curvature
+    that closes the heading error to it with time constant ``tau_s``: error / (speed x tau), the
+    speed at least 1 m/s, within the curvature limit. So the path turns with the lane and comes back
+    to it from a sideways offset; no route point within ROUTE_CAPTURE_M: curvature 0. The inputs are
+    data: it adds no parameter and no tangent, and in closed loop it steers the ego back to its route
+    instead of holding what it did last.
+
+    Re-aiming every step (80 iterations of about 30 small ops) cost 20 ms per call on a 2-core CPU,
+    a quarter of a tiny-planner training step and most of a batch-1 closed-loop call; every 0.5 s it
+    costs 3-5 ms at the same accuracy (untrained, gain 0.75, training splits: 3.38 against 3.39 m
+    planADE on the demo store, 5.26 against 5.24 m on 2,000 SUMO windows).
     """
+    if tau_s < ROUTE_STEER_STEPS * dt:
+        raise ValueError(f"tau_s must be >= the steering period {ROUTE_STEER_STEPS * dt:g} s, got {tau_s}")
     B = route.shape[0]
-    points, heading = route[..., :2].reshape(B, -1, 2), route[..., 2].reshape(B, -1)  # (B, R * P, 2), (B, R * P)
-    valid = route_valid.reshape(B, -1)  # (B, R * P)
-    x, y, yaw, speed = ego_state[:, 0], ego_state[:, 1], ego_state[:, 2], ego_state[:, 3]  # (B,) each
+    far = torch.full_like(route[..., :2], 1e4)  # invalid points: never the nearest within the capture distance
+    points = torch.where(route_valid[..., None], route[..., :2], far).reshape(B, -1, 2)  # (B, R * P, 2)
+    heading = route[..., 2].reshape(B, -1)  # (B, R * P)
+    table = torch.cat([points, torch.cos(heading)[..., None], torch.sin(heading)[..., None]], dim=-1)  # (B, R * P, 4)
+    position, yaw = ego_state[:, :2], ego_state[:, 2]  # (B, 2), (B,)
+    times = dt * torch.arange(1, horizon + 1, dtype=ego_state.dtype, device=ego_state.device)  # (T,) [s]
+    speeds = (ego_state[:, 3:4] + accel[:, None] * times).clamp(min=0.0)  # (B, T) [m/s]
+    gains = 1.0 / (speeds.clamp(min=1.0) * tau_s)  # (B, T) [1/m per rad]
+    aheads = (speeds * ROUTE_LOOKAHEAD_S).clamp(min=ROUTE_LOOKAHEAD_MIN_M)  # (B, T) [m]
+    steps = speeds * dt  # (B, T) [m] travelled per step
     out = []
-    for _ in range(horizon):
-        speed = (speed + accel * dt).clamp(min=0.0)
-        d2 = (points[..., 0] - x[:, None]) ** 2 + (points[..., 1] - y[:, None]) ** 2  # (B, R * P) [m^2]
-        d2 = torch.where(valid, d2, torch.full_like(d2, torch.inf))
+    for t in range(0, horizon, ROUTE_STEER_STEPS):
+        cos, sin = torch.cos(yaw), torch.sin(yaw)
+        d2 = (points - position[:, None]).square().sum(-1)  # (B, R * P) [m^2]
         nearest_d2, nearest = d2.min(dim=-1)  # (B,)
-        near = nearest[:, None]
-        lane_heading = heading.gather(-1, near)[:, 0]  # (B,) [rad]
-        ahead = (speed * ROUTE_LOOKAHEAD_S).clamp(min=ROUTE_LOOKAHEAD_MIN_M)  # (B,) [m]
-        aim_x = points[..., 0].gather(-1, near)[:, 0] + ahead * torch.cos(lane_heading)
-        aim_y = points[..., 1].gather(-1, near)[:, 0] + ahead * torch.sin(lane_heading)
-        error = wrap_angle(torch.atan2(aim_y - y, aim_x - x) - yaw)  # (B,) [rad]
-        curvature = error / (speed.clamp(min=1.0) * tau_s)
-        curvature = torch.where(nearest_d2 <= ROUTE_CAPTURE_M**2, curvature, torch.zeros_like(curvature))
-        curvature = curvature.clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)
-        yaw = yaw + curvature * speed * dt  # the rollout's semi-implicit Euler step
-        x, y = x + speed * torch.cos(yaw) * dt, y + speed * torch.sin(yaw) * dt
-        out.append(curvature)
-    return torch.stack(out, dim=-1)  # (B, T)
+        near = table.gather(1, nearest[:, None, None].expand(B, 1, 4))[:, 0]  # (B, 4) x, y, cos, sin
+        to_aim = near[:, :2] + aheads[:, t, None] * near[:, 2:] - position  # (B, 2) [m]
+        error = torch.atan2(cos * to_aim[:, 1] - sin * to_aim[:, 0], cos * to_aim[:, 0] + sin * to_aim[:, 1])  # [rad]
+        captured = (nearest_d2 <= ROUTE_CAPTURE_M**2).to(error.dtype)
+        curvature = (error * gains[:, t] * captured).clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M)  # (B,)
+        travelled = steps[:, t : t + ROUTE_STEER_STEPS]  # (B, S) [m] the steps until the next aim
+        yaws = yaw[:, None] + curvature[:, None] * travelled.cumsum(-1)  # (B, S), the rollout's semi-implicit Euler
+        position = position + torch.stack([(travelled * torch.cos(yaws)).sum(-1),
+                                           (travelled * torch.sin(yaws)).sum(-1)], dim=-1)
+        yaw = yaws[:, -1]
+        out.append(curvature[:, None].expand_as(travelled))
+    return torch.cat(out, dim=-1)  # (B, T)
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:
