@@ -21,6 +21,8 @@ import platform
 import time
 from pathlib import Path
 
+from gradcurriculum.palette import BASELINE_STYLES
+
 RESULTS = Path(__file__).resolve().parent / "results"
 GRID_OF = {"tiny": "demo", "cpu": "cpu", "paper": "paper"}
 # The baselines whose neighbour predictions differ (planner.baselines.prediction_function).
@@ -82,10 +84,11 @@ def figure(curves: dict[str, list[dict]], stores: dict[str, str], baselines: dic
             for preset, rows in curves.items():
                 if stores[preset] == root:
                     ax.plot([r["scenario_passes"] for r in rows], [r[metric] for r in rows], marker="o", label=preset)
-            for (name, m), style in zip(baselines[root].items(), (":", "--", "-."), strict=False):
+            for i, (name, m) in enumerate(baselines[root].items()):  # every baseline, the report's styles
                 if metric == "plan_ade" or name in PREDICTION_BASELINES:
                     shown = name.replace("_", " ") if metric == "plan_ade" else PREDICTION_BASELINES[name]
-                    ax.axhline(m[metric], color="grey", ls=style, lw=1, label=f"baseline: {shown}")
+                    colour, dashes = BASELINE_STYLES[i % len(BASELINE_STYLES)]
+                    ax.axhline(m[metric], color=colour, ls=dashes, lw=1, label=f"baseline: {shown}")
             ax.set_xscale("log")
             ax.set_xlabel("training scenario-passes")
             ax.set_ylabel(f"validation {label}")

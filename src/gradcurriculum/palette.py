@@ -17,7 +17,8 @@ TIERS = (BLUE, GREEN, ORANGE, VERMILLION)
 # Neutral greys: map geometry and reference lines, never a method.
 GREY_DARK, GREY, GREY_LIGHT, GREY_PALE = "#333333", "#777777", "#BBBBBB", "#EEEEEE"
 # Reference planners: dashed grey lines, each its own dash pattern so coinciding lines stay apart.
-BASELINE_STYLES = ((GREY_DARK, (0, (6, 3))), (GREY, (0, (3, 2))), ("#999999", (0, (8, 2, 2, 2))))
+BASELINE_STYLES = ((GREY_DARK, (0, (6, 3))), (GREY, (0, (3, 2))), ("#999999", (0, (8, 2, 2, 2))),
+                   (GREY_DARK, (0, (1, 2))))  # one per planner.baselines.BASELINES entry
 
 # Scene roles.
 EGO = ORANGE  # the ego box and its executed / past path

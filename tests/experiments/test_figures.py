@@ -107,3 +107,13 @@ def test_curves_draw_the_baselines(results, tmp_path):
     assert lines["baseline: ridge"][1] == (1.2, 1.2)
     assert "baseline: ridge" in [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     figures.save(fig, tmp_path / "curves")
+
+
+def test_every_registered_baseline_gets_its_own_line_style():
+    # Coinciding baselines (route following and constant acceleration can be 0.1 m apart) must stay
+    # apart: one (colour, dashes) per planner.baselines entry, none repeated.
+    from gradcurriculum.palette import BASELINE_STYLES
+    from gradcurriculum.planner.baselines import BASELINES
+
+    assert len(BASELINE_STYLES) >= len(BASELINES)
+    assert len({(c, tuple(d[1])) for c, d in BASELINE_STYLES}) == len(BASELINE_STYLES)
