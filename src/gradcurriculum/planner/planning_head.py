@@ -38,7 +38,8 @@ def anchor_controls(ego_state: torch.Tensor, gain: float, curvature_gain: float 
     gains 1: CLS-NR 10.5, uniform, against 41.3 unanchored, though its open-loop planADE was the best,
     3.28 m); at gain g the acceleration settles at residual / (1 - g). Open loop, 0.75 x the present
     acceleration held is also a better plan than all of it (4.13 against 4.29 m, untrained). The
-    recipe holds no curvature: 0.5 of it gained 0.08 m open loop over three seeds, within their spread.
+    present curvature is not worth holding (0.5 of it gained 0.08 m open loop over three seeds,
+    within their spread); the recipe's curvature anchor steers onto the route (``route_curvature``).
     """
     accel = gain * ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
     curvature = ego_state[:, 5] / ego_state[:, 3].abs().clamp(min=1.0)  # (B,) yaw rate / speed (>= 1 m/s)
