@@ -52,8 +52,8 @@ class PlannerConfig:
     plan_anchor: str = "zero"  # zero: the planning MLP's controls are absolute (paper) | acceleration: its
     #   accelerations are offsets from plan_anchor_gain x the ego's present acceleration, so an untrained
     #   head plans about that acceleration held instead of constant speed (planning_head.anchor_controls) |
-    #   route: the same accelerations, and curvatures that steer at a point ahead on the nearest route lane
-    #   step by step (planning_head.route_curvature), so an untrained head follows its route
+    #   route: the same accelerations, and curvatures that steer, every 0.5 s, at a point ahead on the
+    #   nearest route lane (planning_head.route_curvature), so an untrained head follows its route
     plan_anchor_gain: float = 0.75  # share of the present acceleration the anchor holds (below 1, so a
     #   planner driving on its own outputs in closed loop settles instead of integrating its residuals)
     plan_anchor_curvature_gain: float = 0.0  # share of the present curvature (yaw rate / speed) it holds

@@ -68,8 +68,8 @@ def route_curvature(ego_state: torch.Tensor, accel: torch.Tensor, route: torch.T
     instead of holding what it did last.
 
     Re-aiming every step (80 iterations of about 30 small ops) cost 20 ms per call on a 2-core CPU,
-    a quarter of a tiny-planner training step and most of a batch-1 closed-loop call; every 0.5 s it
-    costs 3-5 ms at the same accuracy (untrained, gain 0.75, training splits: 3.38 against 3.39 m
+    a quarter of a tiny-planner training step (the demo took 14.5 instead of 12.9 min); every 0.5 s
+    it costs 3-5 ms at the same accuracy (untrained, gain 0.75, training splits: 3.38 against 3.39 m
     planADE on the demo store, 5.26 against 5.24 m on 2,000 SUMO windows).
     """
     if tau_s < ROUTE_STEER_STEPS * dt:

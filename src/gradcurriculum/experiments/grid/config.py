@@ -79,8 +79,8 @@ class GridConfig:
 # the planner-learning issue; each is a documented config field, and `paper` sets none of them):
 # inputs in O(1) units; the plan's accelerations as residuals over 0.75 x the ego's present one, its
 # curvatures as residuals over steering onto the route (plan_anchor=route: an untrained planner then
-# follows its lane; demo store, 3 seeds: planADE 2.59 m against 3.52 with the acceleration anchor alone,
-# closed loop CLS-NR 72.9 against 37.2, seed 3407), and the predictions as residuals over each agent's
+# follows its lane; the demo grid, 3 seeds: planADE 2.60 m against 3.52 with the acceleration anchor
+# alone, closed loop CLS-NR 64.9 against 36.8), and the predictions as residuals over each agent's
 # constant-acceleration path (an untrained planner then predicts that baseline); curvature outputs in
 # units of 0.01 1/m (raw curvature outputs were the largest single cause of slow learning); no dropout
 # (short runs underfit; dropout's mask draws were also 20 % of a CPU step); cosine LR with warm-up;
