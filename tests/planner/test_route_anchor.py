@@ -9,8 +9,14 @@ import pytest
 import torch
 
 from gradcurriculum.planner import build_model
-from gradcurriculum.planner.planning_head import MAX_CURVATURE_PER_M, route_curvature, unicycle_rollout
-from gradcurriculum.scenario.contract import NUM_FUTURE
+from gradcurriculum.planner.config import ROUTE_STEER_STEPS, PlannerConfig
+from gradcurriculum.planner.planning_head import (
+    MAX_ACCEL_MPS2,
+    MAX_CURVATURE_PER_M,
+    route_curvature,
+    unicycle_rollout,
+)
+from gradcurriculum.scenario.contract import DT_S, NUM_FUTURE
 
 T = NUM_FUTURE
 
@@ -86,10 +92,10 @@ def test_an_untrained_route_anchored_head_plans_the_anchor(batch):
     with torch.no_grad():
         out = model(batch)
         scene = model.encoder(batch)
-    expected_k = route_curvature(scene.ego_state, 0.75 * scene.ego_state[:, 4].clamp(-5, 5), scene.route_lanes,
-                                 scene.route_valid, 0.5, T)
-    torch.testing.assert_close(out.controls[..., 1], expected_k.clamp(-MAX_CURVATURE_PER_M, MAX_CURVATURE_PER_M))
-    torch.testing.assert_close(out.controls[..., 0], (0.75 * scene.ego_state[:, 4:5].clamp(-5, 5)).expand(-1, T))
+    accel = 0.75 * scene.ego_state[:, 4].clamp(-MAX_ACCEL_MPS2, MAX_ACCEL_MPS2)  # (B,)
+    expected_k = route_curvature(scene.ego_state, accel, scene.route_lanes, scene.route_valid, 0.5, T)
+    torch.testing.assert_close(out.controls[..., 1], expected_k)
+    torch.testing.assert_close(out.controls[..., 0], accel[:, None].expand(-1, T))
     assert out.controls[..., 1].abs().max() > 0, "the test batch has routes to turn onto"
     plain = build_model("tiny", plan_anchor="acceleration", plan_anchor_gain=0.75, dropout=0.0).eval()
     plain.load_state_dict(model.state_dict())
@@ -100,8 +106,12 @@ def test_an_untrained_route_anchored_head_plans_the_anchor(batch):
 def test_route_anchor_options_are_checked():
     with pytest.raises(ValueError, match="plan_anchor_curvature_gain"):
         build_model("tiny", plan_anchor="route", plan_anchor_curvature_gain=0.5)
+    period_s = ROUTE_STEER_STEPS * DT_S  # a time constant below the steering period overshoots each aim
     with pytest.raises(ValueError, match="plan_anchor_route_tau_s"):
-        build_model("tiny", plan_anchor="route", plan_anchor_route_tau_s=0.3)
+        build_model("tiny", plan_anchor="route", plan_anchor_route_tau_s=period_s - 0.01)
+    with pytest.raises(ValueError, match="tau_s"):
+        route_curvature(torch.zeros(1, 6), torch.zeros(1), *straight_route(), tau_s=period_s - 0.01, horizon=T)
+    assert PlannerConfig(plan_anchor="route", plan_anchor_route_tau_s=period_s).plan_anchor_route_tau_s == period_s
 
 
 def test_the_route_following_baseline_is_what_an_untrained_recipe_planner_plans(batch):

@@ -14,10 +14,11 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-from gradcurriculum.scenario.contract import NUM_FUTURE, NUM_PREDICTED
+from gradcurriculum.scenario.contract import DT_S, NUM_FUTURE, NUM_PREDICTED
 
 PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration", "held_acceleration")
 PLAN_ANCHORS = ("zero", "acceleration", "route")
+ROUTE_STEER_STEPS = 5  # plan_anchor=route re-aims every 5 steps (0.5 s), holding its curvature between
 SPEED_FLOORS = ("clamp", "straight_through")  # planning_head.unicycle_rollout: how the floor at 0 m/s differentiates
 
 
@@ -58,7 +59,7 @@ class PlannerConfig:
     #   planner driving on its own outputs in closed loop settles instead of integrating its residuals)
     plan_anchor_curvature_gain: float = 0.0  # share of the present curvature (yaw rate / speed) it holds
     plan_anchor_route_tau_s: float = 0.5  # route: time constant [s] of the steering, at least its 0.5 s period
-    #   (planning_head.ROUTE_STEER_STEPS; on the training splits of both engines, untrained, 0.3-0.5 s with
+    #   (ROUTE_STEER_STEPS; on the training splits of both engines, untrained, 0.3-0.5 s with
     #   re-aiming every step were within 0.03 m of each other)
     speed_floor: str = "clamp"  # SPEED_FLOORS: clamp (paper: no gradient below 0 m/s) |
     #   straight_through (the same plans; the gradient passes the floor, so a plan stuck at standstill has one)
@@ -83,9 +84,9 @@ class PlannerConfig:
         if self.plan_anchor == "route" and self.plan_anchor_curvature_gain:
             raise ValueError("plan_anchor=route sets the curvature anchor from the route; plan_anchor_curvature_gain "
                              f"must be 0 with it, got {self.plan_anchor_curvature_gain}")
-        if self.plan_anchor_route_tau_s < 0.5:  # planning_head.ROUTE_STEER_STEPS x DT_S: no overshoot
-            raise ValueError(f"plan_anchor_route_tau_s must be >= 0.5 s, the anchor's steering period; got "
-                             f"{self.plan_anchor_route_tau_s}")
+        if self.plan_anchor_route_tau_s < ROUTE_STEER_STEPS * DT_S:  # a shorter one overshoots each aim
+            raise ValueError(f"plan_anchor_route_tau_s must be >= {ROUTE_STEER_STEPS * DT_S:g} s, the anchor's "
+                             f"steering period; got {self.plan_anchor_route_tau_s}")
         if self.speed_floor not in SPEED_FLOORS:
             raise ValueError(f"speed_floor must be one of {SPEED_FLOORS}, got {self.speed_floor!r}")
         if not 0.0 <= self.dropout < 1.0:

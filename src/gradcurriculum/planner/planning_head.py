@@ -12,7 +12,7 @@ import math
 import torch
 from torch import nn
 
-from gradcurriculum.planner.config import PlannerConfig
+from gradcurriculum.planner.config import ROUTE_STEER_STEPS, PlannerConfig
 from gradcurriculum.planner.encoders import PolylineEncoder
 from gradcurriculum.planner.layers import CrossAttentionBlock
 from gradcurriculum.scenario.contract import DT_S, POLYLINE_CHANNELS, ROUTE_LANE_POINTS
@@ -49,7 +49,6 @@ def anchor_controls(ego_state: torch.Tensor, gain: float, curvature_gain: float 
 
 ROUTE_CAPTURE_M = 5.0  # [m] route points farther than this from the anchor path steer nothing
 ROUTE_LOOKAHEAD_S, ROUTE_LOOKAHEAD_MIN_M = 0.5, 2.0  # the aim point: speed x 0.5 s ahead, at least 2 m
-ROUTE_STEER_STEPS = 5  # the anchor re-aims every 5 steps (0.5 s) and holds its curvature in between
 
 
 def route_curvature(ego_state: torch.Tensor, accel: torch.Tensor, route: torch.Tensor, route_valid: torch.Tensor,
