@@ -2,6 +2,7 @@
 
     python benchmarks/bench_train_step.py                 # tiny, cpu, paper; batch 16; 1 torch thread
     python benchmarks/bench_train_step.py --presets tiny --threads 2 --iters 20
+    python benchmarks/bench_train_step.py --presets tiny --compile   # + the recipe's step through torch.compile
 
 before = what every preset trained with until the recipe: dropout 0.1, AdamW's for-loop kernel
 (torch's CPU default), no anchors. after = the ``demo`` / ``cpu`` grid recipe's network and step
@@ -12,6 +13,11 @@ Both take forward + per-scenario loss + backward + clip + AdamW on the same real
 batch, and are timed step by step in alternation, so a change in machine load hits both alike.
 Medians are reported; the ratio of the medians is the speed-up. Prints a table and writes
 benchmarks/results/train_step.json.
+
+``--compile`` adds a third variant, *compiled*: the *after* network through ``torch.compile`` (inductor,
+a C++ compiler needed), its first step's seconds (the compilation) reported beside its steady-state
+rate. On the 2-core AMD EPYC of 2026-12-22 the tiny step compiled for minutes and then ran no faster
+than eager, which is why no preset compiles (the closing note of the planner-learning issue).
 
 The process first fixes glibc's malloc thresholds, as every ``gradcurriculum`` process and worker
 does (``runtime.tune_malloc``); ``--no-tune-malloc`` measures glibc's defaults instead (it cannot be
@@ -52,6 +58,8 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=10)
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--compile", action="store_true",
+                   help="also time the recipe's step through torch.compile (minutes of compilation per preset)")
     p.add_argument("--no-tune-malloc", dest="tune_malloc", action="store_false",
                    help="keep glibc's default malloc thresholds (the package's processes fix them)")
     args = p.parse_args()
@@ -69,6 +77,12 @@ def main() -> None:
             torch.manual_seed(0)
             model = build_model(preset, **v["planner"]).train()
             steps[k] = make_step(model, batch, model, fused=v["fused"], clip=1.0)
+        compile_s = None
+        if args.compile:
+            torch.manual_seed(0)
+            model = build_model(preset, **VARIANTS["after"]["planner"]).train()
+            steps["compiled"] = make_step(model, batch, torch.compile(model), fused=True, clip=1.0)
+            compile_s = steps["compiled"]()  # the first call compiles
         times = {k: [] for k in steps}
         for i in range(args.warmup + iters):
             for k, step in steps.items():
@@ -79,9 +93,14 @@ def main() -> None:
         row = {"preset": preset, "batch_size": args.batch_size, "iters": iters,
                **{f"{k}_scenarios_per_s": args.batch_size / med[k] for k in med},
                "speedup": med["before"] / med["after"]}
+        line = (f"{preset:<6} before {row['before_scenarios_per_s']:6.1f} scen/s   after "
+                f"{row['after_scenarios_per_s']:6.1f} scen/s   x{row['speedup']:.2f}")
+        if compile_s is not None:
+            row |= {"compile_s": compile_s, "compiled_over_after": med["after"] / med["compiled"]}
+            line += (f"   compiled {row['compiled_scenarios_per_s']:6.1f} scen/s (x{row['compiled_over_after']:.2f} "
+                     f"over after; compiling took {compile_s:.0f} s)")
         rows.append(row)
-        print(f"{preset:<6} before {row['before_scenarios_per_s']:6.1f} scen/s   after "
-              f"{row['after_scenarios_per_s']:6.1f} scen/s   x{row['speedup']:.2f}", flush=True)
+        print(line, flush=True)
     from gradcurriculum.io import write_json_atomic
 
     write_json_atomic(RESULTS, {"rows": rows, "variants": VARIANTS, "threads": args.threads,

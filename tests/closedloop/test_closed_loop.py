@@ -210,6 +210,26 @@ def test_cli_and_animation(store, tmp_path):
     assert path.exists() and path.stat().st_size > 1000
 
 
+def test_animation_has_one_frame_per_drawn_step_and_the_ego_in_each(tmp_path):
+    """The GIF holds every ``every``-th step; each frame shows the ego box (its colour) and the agents move."""
+    from matplotlib.colors import to_rgb
+    from PIL import Image
+
+    from gradcurriculum import palette
+
+    ro, _ = _one(slow_lead_spec, ConstantVelocityPlanner(), horizon=4.0)
+    gif = Image.open(animate_rollout(ro, tmp_path / "r.gif", every=5))
+    assert gif.n_frames == len(range(0, len(ro.t), 5))
+    ego = np.array(to_rgb(palette.EGO)) * 255
+    frames = []
+    for k in range(gif.n_frames):
+        gif.seek(k)
+        rgb = np.asarray(gif.convert("RGB"), dtype=float)
+        frames.append(rgb)
+        assert (np.abs(rgb - ego).max(axis=-1) < 30).sum() > 50, f"frame {k} has no ego box"
+    assert all(np.abs(a - b).max() > 0 for a, b in zip(frames, frames[1:])), "consecutive frames are identical"
+
+
 def test_baseline_planners_from_the_cli(store, tmp_path):
     """constant-acceleration by name; ridge from a saved model (--ckpt) or fitted on the store's train split."""
     import json

@@ -36,6 +36,7 @@ def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
     from matplotlib.patches import Polygon
 
     ro = rollout
@@ -49,19 +50,32 @@ def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int
     fig, ax = plt.subplots(figsize=(6, 6), dpi=80)
     frames = list(range(0, len(ro.t), every))
 
+    # The map and the expert's path do not move: drawn once, as one collection per line width (a GIF
+    # frame then redraws a few dozen artists instead of every lane).
+    lines = geo.centrelines()
+    for connector, lw in ((False, 1.2), (True, 0.8)):
+        ax.add_collection(LineCollection([xy for xy, c in lines if c == connector], colors=palette.LANE,
+                                         linewidths=lw, zorder=1))
+    for cw in geo.crosswalks:
+        ax.fill(cw[:, 0], cw[:, 1], color=palette.CROSSWALK, zorder=0)
+    ax.plot(ro.expert[:, 0], ro.expert[:, 1], "--", color=palette.EXPERT, lw=0.8, zorder=2, label="expert (log)")
+    executed, = ax.plot([], [], color=palette.EGO, lw=2.0, zorder=4, label="executed")
+    plan, = ax.plot([], [], color=palette.EGO_FUTURE, lw=1.2, zorder=5, label="plan")
+    ax.legend(loc="lower left", fontsize=7)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    moving: list = []  # this frame's agents, lights and labels, removed before the next one
+
     def draw(f: int) -> None:
-        ax.clear()
+        for artist in moving:
+            artist.remove()
+        moving.clear()
         cx, cy = ro.ego[f, 0], ro.ego[f, 1]
-        for xy, connector in geo.centrelines():
-            ax.plot(xy[:, 0], xy[:, 1], color=palette.LANE, lw=0.8 if connector else 1.2, zorder=1)
         for xy, state in geo.light_marks(ro, f):
-            ax.plot(*xy, marker="s", ms=5, color=LIGHT_COLOURS.get(int(state), palette.GREY), zorder=3)
-        for cw in geo.crosswalks:
-            ax.fill(cw[:, 0], cw[:, 1], color=palette.CROSSWALK, zorder=0)
-        ax.plot(ro.expert[:, 0], ro.expert[:, 1], "--", color=palette.EXPERT, lw=0.8, zorder=2, label="expert (log)")
-        ax.plot(ro.ego[: f + 1, 0], ro.ego[: f + 1, 1], color=palette.EGO, lw=2.0, zorder=4, label="executed")
-        if f < len(ro.plans):
-            ax.plot(ro.plans[f, :, 0], ro.plans[f, :, 1], color=palette.EGO_FUTURE, lw=1.2, zorder=5, label="plan")
+            moving.extend(ax.plot(*xy, marker="s", ms=5, color=LIGHT_COLOURS.get(int(state), palette.GREY), zorder=3))
+        executed.set_data(ro.ego[: f + 1, 0], ro.ego[: f + 1, 1])
+        plan.set_data(*(ro.plans[f, :, :2].T if f < len(ro.plans) else ([], [])))
         for j in np.flatnonzero(ro.agent_alive[:, f]):
             xy = ro.agent_xy[j, f]
             if abs(xy[0] - cx) > view_m * 1.5 or abs(xy[1] - cy) > view_m * 1.5:
@@ -69,33 +83,32 @@ def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int
             hit = over[j, f]
             c = palette.COLLISION if hit else KIND_COLOURS.get(int(ro.agent_kind[j]), palette.GREY)
             poly = box_corners(xy, ro.agent_heading[j, f], *ro.agent_size[j])
-            ax.add_patch(Polygon(poly, closed=True, fc=c, ec="k", lw=0.5, alpha=0.9 if hit else 0.7,
-                                 zorder=9 if hit else 6))  # a colliding agent is drawn over the ego
+            moving.append(ax.add_patch(Polygon(poly, closed=True, fc=c, ec="k", lw=0.5, alpha=0.9 if hit else 0.7,
+                                               zorder=9 if hit else 6)))  # a colliding agent is drawn over the ego
             if hit:
-                ax.annotate("collision", xy + 2.5, color=palette.COLLISION, fontsize=8, zorder=10)
+                moving.append(ax.annotate("collision", xy + 2.5, color=palette.COLLISION, fontsize=8, zorder=10))
             elif ro.agent_kind[j] != PEDESTRIAN and ro.agent_parked[j]:
-                ax.plot(*xy, "kx", ms=3, zorder=7)
+                moving.extend(ax.plot(*xy, "kx", ms=3, zorder=7))
         ego_poly = box_corners(ce[f], he[f], length, width)
-        ax.add_patch(Polygon(ego_poly, closed=True, fc=palette.EGO, ec="k", lw=0.8, zorder=8))
+        moving.append(ax.add_patch(Polygon(ego_poly, closed=True, fc=palette.EGO, ec="k", lw=0.8, zorder=8)))
         ax.set_xlim(cx - view_m, cx + view_m)
         ax.set_ylim(cy - view_m, cy + view_m)
-        ax.set_aspect("equal")
-        ax.set_xticks([])
-        ax.set_yticks([])
         ax.set_title(f"{ro.family} ({ro.agents}, {ro.planner})  t = {ro.t[f]:.1f} s  v = {ro.ego[f, 3]:.1f} m/s",
                      fontsize=8)
-        ax.legend(loc="lower left", fontsize=7)
 
     try:
         import PIL  # noqa: F401
-        from matplotlib.animation import FuncAnimation, PillowWriter
+        from matplotlib.animation import PillowWriter
     except ImportError:
-        FuncAnimation = None
+        PillowWriter = None
     try:
-        if FuncAnimation is not None:
+        if PillowWriter is not None:
             path = out_path if out_path.suffix == ".gif" else out_path.with_suffix(".gif")
-            with atomic_path(path) as tmp:
-                FuncAnimation(fig, draw, frames=frames).save(tmp, writer=PillowWriter(fps=fps))
+            writer = PillowWriter(fps=fps)
+            with atomic_path(path) as tmp, writer.saving(fig, tmp, dpi=fig.dpi):
+                for f in frames:  # one render per frame (FuncAnimation renders each frame twice)
+                    draw(f)
+                    writer.grab_frame()
         else:
             path = out_path.with_suffix("")
             tmp_dir = temp_dir_beside(path, overwrite=True)  # a derived output: replaced whole

@@ -159,27 +159,40 @@ def write_closed_loop(cfg, results: pd.DataFrame, store, previous: dict | None =
             and previous.get("picks") == picks and all((folder / g["file"]).is_file() for g in previous["gifs"])):
         return previous
 
+    from gradcurriculum.experiments.grid.launch import parallelism
+    from gradcurriculum.parallel import task_map
+
+    job = {"grid": str(cfg.out), "data": str(cfg.data), "folder": str(folder), "settings": settings}
+    # One pick per job, as many at once as the grid runs (its runs are over, so their cores are free), each
+    # with a run's threads, as its closed-loop scores were computed.
+    with task_map("local", min(parallelism(cfg), len(picks)), shared=job, torch_threads=cfg.threads_per_run) as imap:
+        gifs = [g for pick_gifs in imap(_draw_pick, picks) for g in pick_gifs]
+    for stale in set(folder.glob("*.gif")) - {folder / g["file"] for g in gifs}:
+        stale.unlink()  # GIFs of earlier picks
+    return _entry("written", settings=settings, picks=picks, gifs=gifs)
+
+
+def _draw_pick(pick: dict, job: dict) -> list[dict]:
+    """Re-drive one pick's checkpoint on the grid's closed-loop scenarios; GIFs of its best and worst one."""
     from gradcurriculum.closedloop import animate_rollout
     from gradcurriculum.closedloop.metrics import scenario_metrics
     from gradcurriculum.closedloop.planners import resolve_planner
     from gradcurriculum.closedloop.scenarios import scenarios_from_store
     from gradcurriculum.closedloop.simulation import run_closed_loop
 
-    scenarios = scenarios_from_store(cfg.data, "val", settings["limit"] or None)
+    settings = job["settings"]
+    scenarios = scenarios_from_store(job["data"], "val", settings["limit"] or None)
+    rollouts = run_closed_loop(scenarios, resolve_planner(Path(job["grid"]) / pick["checkpoint"]), settings["agents"],
+                               settings["horizon_s"], settings["replan_every"])
+    scores = [scenario_metrics(r)["score"] for r in rollouts]
     gifs = []
-    for pick in picks:
-        rollouts = run_closed_loop(scenarios, resolve_planner(Path(cfg.out) / pick["checkpoint"]), settings["agents"],
-                                   settings["horizon_s"], settings["replan_every"])
-        scores = [scenario_metrics(r)["score"] for r in rollouts]
-        for i, which in ((int(np.argmax(scores)), "best"), (int(np.argmin(scores)), "worst")):
-            name = f"closed_loop_{pick['method']}_{which}"
-            path = animate_rollout(rollouts[i], folder / f"{name}.gif")  # atomic (closedloop.animation)
-            gifs.append({"name": name, "file": path.name, "method": pick["method"], "seed": pick["seed"],
-                         "label": pick["label"], "which": which, "scenario_id": scenarios[i].scenario_id,
-                         "family": scenarios[i].family, "score": float(scores[i])})
-    for stale in set(folder.glob("*.gif")) - {folder / g["file"] for g in gifs}:
-        stale.unlink()  # GIFs of earlier picks
-    return _entry("written", settings=settings, picks=picks, gifs=gifs)
+    for i, which in ((int(np.argmax(scores)), "best"), (int(np.argmin(scores)), "worst")):
+        name = f"closed_loop_{pick['method']}_{which}"
+        path = animate_rollout(rollouts[i], Path(job["folder"]) / f"{name}.gif")  # atomic (closedloop.animation)
+        gifs.append({"name": name, "file": path.name, "method": pick["method"], "seed": pick["seed"],
+                     "label": pick["label"], "which": which, "scenario_id": scenarios[i].scenario_id,
+                     "family": scenarios[i].family, "score": float(scores[i])})
+    return gifs
 
 
 def write_known_answer(cfg, results: pd.DataFrame, store, previous: dict | None = None) -> dict:
