@@ -44,7 +44,10 @@ def recipe_planner_options() -> dict:
     from gradcurriculum.config import load_config
     from gradcurriculum.experiments.grid import GRID_PRESETS
 
-    return dict(load_config("paper", [*GRID_PRESETS["demo"]["train"], "data=d", "out=o"]).planner_overrides)
+    options = dict(load_config("paper", [*GRID_PRESETS["demo"]["train"], "data=d", "out=o"]).planner_overrides)
+    if options.get("prediction_anchor") == "auto":  # chosen per store; both choices cost the same
+        options["prediction_anchor"] = "constant_acceleration"
+    return options
 
 
 VARIANTS = {"before": {"planner": {"dropout": 0.1}, "fused": False},

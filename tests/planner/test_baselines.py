@@ -10,6 +10,7 @@ from gradcurriculum.planner.baselines import (
     LAMBDAS,
     RidgeModel,
     baseline_output,
+    choose_prediction_anchor,
     constant_acceleration_plan,
     constant_velocity_plan,
     fit_ridge,
@@ -129,6 +130,55 @@ def test_neighbour_constant_acceleration_brakes_to_a_stop_along_its_velocity():
     np.testing.assert_allclose(neighbor_constant_acceleration(arrays)[0, 1], neighbor_constant_velocity(arrays)[0, 1])
     assert prediction_function("constant_acceleration") is neighbor_constant_acceleration
     assert prediction_function("ridge") is prediction_function("constant_velocity") is neighbor_constant_velocity
+
+
+def accelerating_neighbour(future_speed) -> dict[str, np.ndarray]:
+    """A scene whose neighbour 0 drives along +x at 4 m/s until 0.5 s ago and 5 m/s now (+2 m/s^2
+    measured), then at ``future_speed(t)`` [m/s] over the 80 future steps."""
+    s = ego_scene()
+    s = {k: v[0] for k, v in s.items()}
+    s["neighbors_past_valid"][0] = True
+    s["neighbors_past"][0, :, :5] = (10.0, 0.0, 0.0, 4.0, 0.0)
+    s["neighbors_past"][0, -1, :5] = (10.0, 0.0, 0.0, 5.0, 0.0)
+    x = 10.0 + np.cumsum(0.1 * future_speed(T_S))  # [m] rectangle rule, step by step
+    s["neighbors_future"][0, :, 0] = x
+    s["neighbors_future_valid"][0] = True
+    return s
+
+
+def anchor_store(path, futures: dict[str, int]):
+    """A store of ``accelerating_neighbour`` scenes: {split: kind} with kind 'held' (speeds up for 1 s,
+    then cruises), 'constant' (keeps accelerating) or 'cruise' (back to 4 m/s at once)."""
+    speeds = {"held": lambda t: np.minimum(5 + 2 * t, 7.0), "constant": lambda t: 5 + 2 * t,
+              "cruise": lambda t: np.full_like(t, 5.0)}
+    items = []
+    for split, (kind, n) in futures.items():
+        for i in range(n):
+            items.append((accelerating_neighbour(speeds[kind]), {
+                "scenario_id": f"m_{split}{i:04d}", "source": "test", "map_name": "m", "scenario_type": kind,
+                "split": split, "token": f"{split}{i}", "group": f"{split}{i}"}))
+    return ScenarioStore(write_store(path, items))
+
+
+@pytest.mark.parametrize("kind, expected", [("held", "held_acceleration"), ("constant", "constant_acceleration"),
+                                            ("cruise", "constant_velocity")])
+def test_auto_prediction_anchor_is_the_extrapolation_that_fits_the_training_split(tmp_path, kind, expected):
+    # The validation split holds the other kind, many times over: only the training split decides.
+    other = "cruise" if kind != "cruise" else "constant"
+    store = anchor_store(tmp_path / "s", {"train": (kind, 3), "val": (other, 9)})
+    choice, ades = choose_prediction_anchor(store, "train")
+    assert choice == expected and min(ades, key=ades.get) == expected
+    assert set(ades) == {"constant_velocity", "constant_acceleration", "held_acceleration"}
+    assert choose_prediction_anchor(store, "val")[0] != expected
+
+
+def test_auto_prediction_anchor_needs_a_valid_neighbour_future(tmp_path):
+    s = {k: v[0] for k, v in ego_scene().items()}  # no neighbour at all
+    store = ScenarioStore(write_store(tmp_path / "empty", [(s, {
+        "scenario_id": "m_0", "source": "test", "map_name": "m", "scenario_type": "a", "split": "train",
+        "token": "0", "group": "0"})]))
+    with pytest.raises(ValueError, match="prediction_anchor=auto.*'train'.*empty.*no valid future step"):
+        choose_prediction_anchor(store, "train")
 
 
 def test_metric_code_on_a_baseline_output_gives_the_hand_computed_errors():

@@ -37,7 +37,7 @@ def test_learning_recipe_parses_for_the_cpu_presets():
     for preset in ("demo", "cpu"):
         cfg = load_config("paper", [*GRID_PRESETS[preset]["train"], "data=d", "out=o"])
         assert cfg.lr_schedule == "cosine" and cfg.plan_loss_weight == 3.0
-        assert cfg.planner_overrides["prediction_anchor"] == "constant_acceleration"
+        assert cfg.planner_overrides["prediction_anchor"] == "auto"
         assert cfg.planner_overrides["plan_anchor"] == "route"
 
 

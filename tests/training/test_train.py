@@ -23,7 +23,7 @@ from gradcurriculum.training import (
     read_checkpoint,
     train,
 )
-from gradcurriculum.training.checkpoint import planner_state_dict
+from gradcurriculum.training.checkpoint import META_KEY, planner_state_dict
 from gradcurriculum.training.data import epoch_order, torch_seed
 from gradcurriculum.training.module import lr_factor
 from gradcurriculum.training.recipe import build_module
@@ -136,6 +136,20 @@ def test_zero_weight_scenario_does_not_influence_training(store_dir, tmp_path, m
     with pytest.raises(AssertionError):  # control: with weight 1 the altered scenario changes the model
         assert_same_state(final_state(r2.run_dir, 1), final_state(r3.run_dir, 1))
     assert r1.final["w_min"] == 0.0 and r1.final["n_eff"] == pytest.approx(11.0)
+
+
+def test_auto_prediction_anchor_is_chosen_on_the_store_and_kept_in_the_checkpoint(make_cfg, store_dir, tmp_path):
+    from gradcurriculum.planner.baselines import choose_prediction_anchor
+    from gradcurriculum.planner.config import EXTRAPOLATION_ANCHORS
+
+    cfg = make_cfg("epochs=1", "planner_overrides.prediction_anchor=auto", out=tmp_path / "auto")
+    with pytest.raises(ValueError, match="prediction_anchor='auto' is chosen against a store"):
+        build_model(planner_config(cfg))  # never silently some other anchor
+    expected = choose_prediction_anchor(ScenarioStore(store_dir), "train")[0]
+    assert expected in EXTRAPOLATION_ANCHORS
+    train(cfg)
+    meta = read_checkpoint(tmp_path / "auto" / "checkpoints" / "epoch=01.ckpt")[META_KEY]
+    assert meta["planner_config"]["prediction_anchor"] == expected
 
 
 def test_seed_pairing_of_initial_weights(make_cfg, store_dir):

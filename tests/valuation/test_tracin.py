@@ -59,6 +59,10 @@ def test_fast_engines_match_loop_with_the_recipe_network_options(vstore, engine)
     assert options["plan_anchor"] == "route"  # (its curvature loop steps through data only)
     kwargs = {k: (v == "true" if v in ("true", "false") else float(v) if k.endswith("scale") or k == "dropout" else v)
               for k, v in options.items()}
+    if kwargs["prediction_anchor"] == "auto":  # as training resolves it for this store
+        from gradcurriculum.planner.baselines import choose_prediction_anchor
+
+        kwargs["prediction_anchor"] = choose_prediction_anchor(vstore, "train")[0]
     torch.manual_seed(0)
     model = build_model("tiny", **kwargs).eval()
     rows, val = vstore.rows("train")[:4], vstore.rows("val")

@@ -134,6 +134,58 @@ def neighbor_constant_acceleration(arrays: Arrays, num_predicted: int = NUM_PRED
     return constant_acceleration_path(past[:, :, -1, 0:2], v_now, v_before, STEPS_S, hold_s)  # (B, n, T, 2)
 
 
+def neighbor_held_acceleration(arrays: Arrays, num_predicted: int = NUM_PREDICTED) -> np.ndarray:
+    """(B, n, T, 2) [m]: ``neighbor_constant_acceleration`` held for at most ``decoders.ACCEL_HOLD_S``
+    (the ``held_acceleration`` prediction anchor)."""
+    from gradcurriculum.planner.decoders import ACCEL_HOLD_S
+
+    return neighbor_constant_acceleration(arrays, num_predicted, hold_s=ACCEL_HOLD_S)
+
+
+# Each extrapolation a prediction anchor can start from (planner.config.EXTRAPOLATION_ANCHORS), in numpy.
+NEIGHBOR_EXTRAPOLATIONS: dict[str, Callable[[Arrays, int], np.ndarray]] = {
+    "constant_velocity": neighbor_constant_velocity,
+    "constant_acceleration": neighbor_constant_acceleration,
+    "held_acceleration": neighbor_held_acceleration,
+}
+NEIGHBOR_FIELDS = ("neighbors_past", "neighbors_past_valid", "neighbors_future", "neighbors_future_valid")
+ANCHOR_CHOICE_ROWS = 2048  # training scenarios that decide prediction_anchor=auto (the first ones, store order)
+
+
+def neighbor_ade(arrays: Arrays, predicted: np.ndarray) -> tuple[float, int]:
+    """(sum of position errors [m], number of valid (neighbour, step) pairs) of ``predicted`` (B, n, T, 2)
+    against the first n neighbours' observed futures."""
+    n = predicted.shape[1]
+    truth = np.asarray(arrays["neighbors_future"][:, :n, :, :2], dtype=np.float64)  # (B, n, T, 2)
+    valid = np.asarray(arrays["neighbors_future_valid"][:, :n], dtype=bool)  # (B, n, T)
+    err = np.linalg.norm(predicted - truth, axis=-1)  # (B, n, T)
+    return float(err[valid].sum()), int(valid.sum())
+
+
+def choose_prediction_anchor(store, split: str = "train", limit: int = ANCHOR_CHOICE_ROWS,
+                             chunk: int = 1024) -> tuple[str, dict[str, float]]:
+    """(name, {name: ADE [m]}): the extrapolation with the lowest ADE over the valid future steps of the
+    predicted neighbours of the first ``limit`` scenarios of ``split`` (what ``prediction_anchor=auto``
+    becomes). Ties go to the simpler one (``NEIGHBOR_EXTRAPOLATIONS``' order). The families' vehicles
+    brake and accelerate smoothly, so constant acceleration wins there; SUMO's pull away from lights
+    and its pedestrians' accelerations are noisy, so the held one wins there (the closing notes of the
+    urban-traffic issue). Raises ``ValueError`` naming the store when the split has no valid neighbour future."""
+    rows = store.rows(split)[:limit]
+    sums = dict.fromkeys(NEIGHBOR_EXTRAPOLATIONS, 0.0)
+    count = 0
+    for i in range(0, len(rows), chunk):
+        arrays = store.gather(rows[i : i + chunk], NEIGHBOR_FIELDS)
+        for name, extrapolate in NEIGHBOR_EXTRAPOLATIONS.items():
+            total, n = neighbor_ade(arrays, extrapolate(arrays, NUM_PREDICTED))
+            sums[name] += total
+        count += n
+    if count == 0:
+        raise ValueError(f"prediction_anchor=auto: split {split!r} of {store.root} has no valid future step of "
+                         f"any of its first {NUM_PREDICTED} neighbours to choose an anchor on")
+    ades = {name: total / count for name, total in sums.items()}
+    return min(ades, key=ades.get), ades  # the first of equal ones
+
+
 # --- the ridge regression ------------------------------------------------------------------------
 
 ROUTE_LANES_USED, ROUTE_POINT_STRIDE = 3, 5  # the first 3 route lanes, every 5th of their 50 points

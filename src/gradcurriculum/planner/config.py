@@ -16,7 +16,9 @@ from dataclasses import dataclass
 
 from gradcurriculum.scenario.contract import DT_S, NUM_FUTURE, NUM_PREDICTED
 
-PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration", "held_acceleration")
+PREDICTION_ANCHORS = ("position", "constant_velocity", "constant_acceleration", "held_acceleration", "auto")
+# What ``auto`` chooses among (planner.baselines.choose_prediction_anchor), resolved before a network is built.
+EXTRAPOLATION_ANCHORS = ("constant_velocity", "constant_acceleration", "held_acceleration")
 PLAN_ANCHORS = ("zero", "acceleration", "route")
 ROUTE_STEER_STEPS = 5  # plan_anchor=route re-aims every 5 steps (0.5 s), holding its curvature between
 SPEED_FLOORS = ("clamp", "straight_through")  # planning_head.unicycle_rollout: how the floor at 0 m/s differentiates
@@ -49,7 +51,9 @@ class PlannerConfig:
     prediction_anchor: str = "position"  # position: modes regress offsets from the present position |
     #   constant_velocity: from each agent's constant-velocity extrapolation (present position + v t) |
     #   constant_acceleration: from its present along-track acceleration held, stopping at 0 m/s |
-    #   held_acceleration: the same for at most 1 s, then at the speed reached (decoders.ACCEL_HOLD_S)
+    #   held_acceleration: the same for at most 1 s, then at the speed reached (decoders.ACCEL_HOLD_S) |
+    #   auto: whichever of those three extrapolates the training split's neighbours best (lowest ADE); the
+    #   trainer resolves it against the store before building the network, and the checkpoint keeps the choice
     plan_anchor: str = "zero"  # zero: the planning MLP's controls are absolute (paper) | acceleration: its
     #   accelerations are offsets from plan_anchor_gain x the ego's present acceleration, so an untrained
     #   head plans about that acceleration held instead of constant speed (planning_head.anchor_controls) |

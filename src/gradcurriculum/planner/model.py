@@ -44,6 +44,9 @@ class PlannerOutput:
 class GameFormer(nn.Module):
     def __init__(self, config: PlannerConfig):
         super().__init__()
+        if config.prediction_anchor == "auto":
+            raise ValueError("prediction_anchor='auto' is chosen against a store before a network is built "
+                             "(planner.baselines.choose_prediction_anchor, as `gradcurriculum train` does)")
         self.config = config
         self.encoder = SceneEncoder(config)
         self.decoder = Decoder(config)

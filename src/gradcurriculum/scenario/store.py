@@ -289,13 +289,15 @@ class ScenarioStore:
         """One scenario's arrays (copies)."""
         return {name: np.array(a[row]) for name, a in self.arrays.items()}
 
-    def gather(self, rows: np.ndarray) -> dict[str, np.ndarray]:
+    def gather(self, rows: np.ndarray, fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """``rows`` of every field (or of ``fields`` only), in the order given."""
         rows = np.asarray(rows, dtype=np.int64)
         order = np.argsort(rows, kind="stable")  # sorted reads are sequential on disk
         inverse = np.empty_like(order)
         inverse[order] = np.arange(len(rows))
         sorted_rows = rows[order]
-        return {name: a[sorted_rows][inverse] for name, a in self.arrays.items()}
+        arrays = self.arrays if fields is None else {name: self.arrays[name] for name in fields}
+        return {name: a[sorted_rows][inverse] for name, a in arrays.items()}
 
     def batch(self, rows: np.ndarray) -> ScenarioBatch:
         return ScenarioBatch.from_numpy(self.gather(rows), rows)

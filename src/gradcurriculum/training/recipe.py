@@ -17,6 +17,7 @@ same function; only global rank 0 touches the run directory.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -40,6 +41,8 @@ from gradcurriculum.config import (
     validate_config,
 )
 from gradcurriculum.io import write_json_atomic, write_text_atomic
+from gradcurriculum.planner.baselines import choose_prediction_anchor
+from gradcurriculum.planner.config import PlannerConfig
 from gradcurriculum.scenario.store import ScenarioDataset, ScenarioStore
 from gradcurriculum.training.checkpoint import (
     META_KEY,
@@ -100,7 +103,7 @@ def train(cfg: TrainConfig, weighting: Weighting | None = None) -> RunResult:
 
     # 2. Data and network: the store must fit the planner preset.
     store = ScenarioStore(cfg.data)
-    planner = planner_config(cfg)
+    planner = store_planner_config(cfg, store)
     check_store_for_planner(store, planner)
     ScenarioDataset(store, cfg.train_split), ScenarioDataset(store, cfg.val_split)  # non-empty splits
 
@@ -108,7 +111,7 @@ def train(cfg: TrainConfig, weighting: Weighting | None = None) -> RunResult:
     resume = _prepare_run_dir(run_dir, cfg, store.content_hash, planner, write=rank0)
 
     # 4. Seed pairing: the same seed gives the same initial weights whatever the weighting.
-    module = build_module(cfg, store, weighting)
+    module = build_module(cfg, store, weighting, planner)
 
     # 5. Lightning does the loop, accumulation, AMP, clipping, DDP and logging.
     recorder = EpochRecorder(run_dir)
@@ -167,11 +170,27 @@ def _weight_averaging(cfg: TrainConfig) -> list[L.Callback]:
     return [WeightAveraging(multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay))]
 
 
-def build_module(cfg: TrainConfig, store: ScenarioStore, weighting: Weighting) -> PlannerModule:
+def build_module(cfg: TrainConfig, store: ScenarioStore, weighting: Weighting,
+                 planner: PlannerConfig | None = None) -> PlannerModule:
     """The LightningModule with the planner initialised from ``cfg.seed`` alone (seed pairing)."""
+    planner = planner or store_planner_config(cfg, store)
     L.seed_everything(cfg.seed, workers=True, verbose=False)
     epoch_weights = EpochWeights(weighting, store, store.rows(cfg.train_split))
-    return PlannerModule(cfg, planner_config(cfg), store, epoch_weights, store.content_hash)
+    return PlannerModule(cfg, planner, store, epoch_weights, store.content_hash)
+
+
+def store_planner_config(cfg: TrainConfig, store: ScenarioStore) -> PlannerConfig:
+    """``planner_config(cfg)`` with its store-dependent choices made on the training split:
+    ``prediction_anchor=auto`` becomes the extrapolation that fits the split's neighbours best
+    (``planner.baselines.choose_prediction_anchor``). A function of the store's content, so a resumed
+    run makes the same choice, and the checkpoint's ``planner_config`` records it."""
+    planner = planner_config(cfg)
+    if planner.prediction_anchor != "auto":
+        return planner
+    choice, ades = choose_prediction_anchor(store, cfg.train_split)
+    log.info("prediction_anchor=auto: %s (neighbour ADE on %s: %s)", choice, cfg.train_split,
+             ", ".join(f"{k} {v:.3f} m" for k, v in ades.items()))
+    return dataclasses.replace(planner, prediction_anchor=choice)
 
 
 # --- helpers (in the order train() uses them)

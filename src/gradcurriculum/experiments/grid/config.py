@@ -80,13 +80,14 @@ class GridConfig:
 # inputs in O(1) units; the plan's accelerations as residuals over 0.75 x the ego's present one, its
 # curvatures as residuals over steering onto the route (plan_anchor=route: an untrained planner then
 # follows its lane; the demo grid, 3 seeds: planADE 2.60 m against 3.52 with the acceleration anchor
-# alone, closed loop CLS-NR 64.9 against 36.8), and the predictions as residuals over each agent's
-# constant-acceleration path (an untrained planner then predicts that baseline); curvature outputs in
+# alone, closed loop CLS-NR 64.9 against 36.8), and the predictions as residuals over the extrapolation
+# that fits the store's training neighbours best (prediction_anchor=auto: constant acceleration on the
+# families, held acceleration on SUMO; an untrained planner then predicts it); curvature outputs in
 # units of 0.01 1/m (raw curvature outputs were the largest single cause of slow learning); no dropout
 # (short runs underfit; dropout's mask draws were also 20 % of a CPU step); cosine LR with warm-up;
 # the planning terms weighted 3x against the 2 x 11 prediction terms; clipping at 1.
 LEARNING_RECIPE = [
-    "planner_overrides.input_normalization=true", "planner_overrides.prediction_anchor=constant_acceleration",
+    "planner_overrides.input_normalization=true", "planner_overrides.prediction_anchor=auto",
     "planner_overrides.plan_anchor=route",
     "planner_overrides.curvature_output_scale=0.01", "planner_overrides.dropout=0.0",
     "lr_schedule=cosine", "plan_loss_weight=3.0", "grad_clip=1.0",
