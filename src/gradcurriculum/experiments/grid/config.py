@@ -100,8 +100,10 @@ GRID_PRESETS: dict[str, dict] = {
     "tiny": {"train": ["preset=tiny", "epochs=3", "batch_size=4", "accumulate=1", "lr=1e-3", "lr_step_epochs=2"],
              "e_warm": 1, "e_ramp": 2},
     # The main job on a 2-core CPU: the whole default grid (7 methods x 3 seeds) on the demo data
-    # (800 + 200 scenarios) with the tiny planner and the learning recipe.
-    "demo": {"train": ["preset=tiny", *LEARNING_RECIPE, "epochs=6", "batch_size=16", "accumulate=1", "lr=2e-3",
+    # (800 + 200 scenarios) with the tiny planner and the learning recipe. lr 1.5e-3 rather than 2e-3: over
+    # 14 seeds its uniform planADE spreads 1.7 % against 2.4 % (CV) at a mean 1.2 % higher (neither
+    # difference is significant at 14 seeds; the closing note of the planner-learning issue).
+    "demo": {"train": ["preset=tiny", *LEARNING_RECIPE, "epochs=6", "batch_size=16", "accumulate=1", "lr=1.5e-3",
                        "warmup_steps=25"],
              "e_warm": 1, "e_ramp": 4, "closed_loop": True},
     # A serious CPU experiment (about an hour per run on 5,148 scenarios): the cpu planner and the recipe.
