@@ -201,6 +201,17 @@ def test_same_bytes_with_one_or_two_workers_and_schema(tmp_path, short_runs):
     assert ScenarioStore(c).content_hash != sa.content_hash
 
 
+def test_windows_per_sim_caps_each_simulation(tmp_path, short_runs):
+    out = sumo.synthesize_store(tmp_path / "w", train=24, val=0, seed=3, net=FIXTURE, workers=1, progress=False,
+                                windows_per_sim=3)
+    m = ScenarioStore(out).manifest
+    per_sim = m.groupby("group").size()
+    assert len(m) == 24 and per_sim.max() <= 3 and len(per_sim) >= 8  # 24 windows need >= 8 simulations of 3
+    assert json.loads((out / "schema.json").read_text())["sumo"]["windows_per_sim"] == 3
+    with pytest.raises(ValueError, match="windows_per_sim must be a positive integer"):
+        next(sumo.generate(4, 0, "train", net=FIXTURE, progress=False, windows_per_sim=0))
+
+
 def test_mix_is_met_by_choosing_windows_by_tag(tmp_path, short_runs):
     mix = {"stationary_at_traffic_light": 1.0, "on_lane_no_lead": 1.0}
     out = sumo.synthesize_store(tmp_path / "m", train=20, val=0, seed=1, net=FIXTURE, mix=mix, workers=1,

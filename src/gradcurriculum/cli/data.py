@@ -89,6 +89,11 @@ def data_synth(
                    "(default nuPlan-like); sumo: tag shares met by choosing windows by their tag (default: SUMO's "
                    "own mix; types: gradcurriculum.scenario.tags.TAGS)."
     ),
+    windows_per_sim: int = typer.Option(
+        None, "--windows-per-sim", min=1,
+        help="sumo: most windows one simulation gives (default 2000, and at most a quarter of the split). Fewer "
+             "means more simulations: more networks and demands per split, slower generation."
+    ),
     workers: int = WORKERS,
     backend: str = BACKEND,
     address: str = ADDRESS,
@@ -103,12 +108,15 @@ def data_synth(
 
             shares = parse_shares(mix) if mix else None
             path = sumo.synthesize_store(out, train, val, seed, net, shares, workers, overwrite, progress=progress,
-                                         backend=backend, address=address)
+                                         backend=backend, address=address,
+                                         windows_per_sim=windows_per_sim or sumo.WINDOWS_PER_SIM)
         else:
             from gradcurriculum.sim import source as synthetic
 
             if net is not None:
                 fail("--net needs --engine sumo")
+            if windows_per_sim is not None:
+                fail("--windows-per-sim needs --engine sumo")
             mix_shares = synthetic.parse_mix(mix) if mix else None
             path = synthetic.synthesize_store(out, train, val, seed, mix_shares, workers, overwrite,
                                               progress=progress, backend=backend, address=address)

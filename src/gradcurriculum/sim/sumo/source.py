@@ -10,8 +10,8 @@ k = 0, 1, 2, ...: simulation k draws its network (one of the shipped networks, o
 take consecutive networks of the catalogue from a start drawn per (seed, split), so the
 simulations of a split cover different networks. It simulates ``WARMUP_S`` + ``RECORD_S`` seconds and
 offers every admissible window (``sim.sumo.windows``): any car as ego, a present every
-``PRESENT_EVERY_S``. It keeps ``KEEP_FRACTION`` of them, at most ``WINDOWS_PER_SIM`` and at
-most a quarter of the split (``split_cap``: even a small split spans ``MIN_SIMS_PER_SPLIT``
+``PRESENT_EVERY_S``. It keeps ``KEEP_FRACTION`` of them, at most ``windows_per_sim`` (default
+``WINDOWS_PER_SIM``) and at most a quarter of the split (``split_cap``: even a small split spans ``MIN_SIMS_PER_SPLIT``
 networks), the first ones of a random order drawn from the same seed; windows of one simulation
 share their ``group`` (they overlap in time), so a split by group never leaks. The split takes
 the windows of simulation 0, then 1, ... until ``num``, so the output does not depend on the
@@ -206,8 +206,8 @@ class _Split:
 
 def generate_splits(requests: list[tuple[str, int]], seed: int, net: str | Path | None = None,
                     mix: dict[str, float] | None = None, workers: int = 1, backend: str = "local",
-                    address: str | None = None, progress: bool = True, plans: list | None = None
-                    ) -> Iterator[tuple[dict[str, np.ndarray], dict[str, str]]]:
+                    address: str | None = None, progress: bool = True, plans: list | None = None,
+                    windows_per_sim: int = WINDOWS_PER_SIM) -> Iterator[tuple[dict[str, np.ndarray], dict[str, str]]]:
     """Yield the windows ``(sample, meta)`` of each (split, num) request, split after split, in order.
 
     The simulations of all splits share one task map (a split's last simulations overlap the next
@@ -216,13 +216,17 @@ def generate_splits(requests: list[tuple[str, int]], seed: int, net: str | Path 
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    if isinstance(windows_per_sim, bool) or not isinstance(windows_per_sim, (int, np.integer)) or windows_per_sim < 1:
+        raise ValueError(f"windows_per_sim must be a positive integer, got {windows_per_sim!r}")
     splits = []
     for name, num in requests:
         if isinstance(num, bool) or not isinstance(num, (int, np.integer)) or num < 0:
             raise ValueError(f"num must be a non-negative integer, got {num!r}")
         _split_code(name)
-        splits.append(_Split(name, int(num), split_cap(int(num)),
-                             max(4 * MIN_SIMS_PER_SPLIT, int(np.ceil(num / 1000 * MAX_SIMS_PER_1000)))))
+        cap = split_cap(int(num), int(windows_per_sim))
+        # Give up after MAX_SIMS_PER_1000 per 1000 windows, or 4 x the simulations the cap alone needs.
+        max_sims = max(4 * MIN_SIMS_PER_SPLIT, int(np.ceil(num / 1000 * MAX_SIMS_PER_1000)), 4 * -(-int(num) // cap))
+        splits.append(_Split(name, int(num), cap, max_sims))
     if mix is not None:
         mix = normalise_mix(mix)
     bars = {sp.name: tqdm(total=sp.num, disable=not progress, desc=f"sumo {sp.name}", unit="window") for sp in splits}
@@ -265,14 +269,16 @@ def generate_splits(requests: list[tuple[str, int]], seed: int, net: str | Path 
 
 def generate(num: int, seed: int, split: str, net: str | Path | None = None, mix: dict[str, float] | None = None,
              workers: int = 1, backend: str = "local", address: str | None = None, progress: bool = True,
-             plans: list | None = None) -> Iterator[tuple[dict[str, np.ndarray], dict[str, str]]]:
+             plans: list | None = None, windows_per_sim: int = WINDOWS_PER_SIM
+             ) -> Iterator[tuple[dict[str, np.ndarray], dict[str, str]]]:
     """Yield ``num`` windows ``(sample, meta)`` of (seed, split) in order; see the module docstring."""
-    yield from generate_splits([(split, num)], seed, net, mix, workers, backend, address, progress, plans)
+    yield from generate_splits([(split, num)], seed, net, mix, workers, backend, address, progress, plans,
+                               windows_per_sim)
 
 
-def split_cap(num: int) -> int:
-    """Windows one simulation of a split of ``num`` may give: WINDOWS_PER_SIM, and 1 / MIN_SIMS_PER_SPLIT."""
-    return max(1, min(WINDOWS_PER_SIM, -(-num // MIN_SIMS_PER_SPLIT)))
+def split_cap(num: int, windows_per_sim: int = WINDOWS_PER_SIM) -> int:
+    """Windows one simulation of a split of ``num`` may give: ``windows_per_sim``, and 1 / MIN_SIMS_PER_SPLIT."""
+    return max(1, min(windows_per_sim, -(-num // MIN_SIMS_PER_SPLIT)))
 
 
 def expected_yield(plan: SimPlan, cap: int) -> float:
@@ -300,7 +306,8 @@ def normalise_mix(mix: dict[str, float]) -> dict[str, float]:
 
 def synthesize_store(out: str | Path, train: int, val: int, seed: int = 0, net: str | Path | None = None,
                      mix: dict[str, float] | None = None, workers: int = 1, overwrite: bool = False,
-                     progress: bool = True, backend: str = "local", address: str | None = None) -> Path:
+                     progress: bool = True, backend: str = "local", address: str | None = None,
+                     windows_per_sim: int = WINDOWS_PER_SIM) -> Path:
     """Generate ``train`` + ``val`` SUMO windows and publish them as a store at ``out`` (atomically).
 
     ``schema.json`` gets a ``sumo`` section with everything re-simulation needs: SUMO's version,
@@ -315,7 +322,7 @@ def synthesize_store(out: str | Path, train: int, val: int, seed: int = 0, net: 
     writer = StoreWriter(out, overwrite=overwrite)
     try:
         for sample, meta in generate_splits([("train", train), ("val", val)], seed, net, mix, workers, backend,
-                                            address, progress, plans):
+                                            address, progress, plans, windows_per_sim):
             writer.add(sample, meta)
             counts[meta["scenario_type"]] = counts.get(meta["scenario_type"], 0) + 1
     except BaseException:
@@ -325,6 +332,6 @@ def synthesize_store(out: str | Path, train: int, val: int, seed: int = 0, net: 
     made = {"source": SOURCE, "seed": int(seed), "train": int(train), "val": int(val), "net": None if net is None
             else str(net), "mix": mix, "achieved_mix": {k: v / total for k, v in sorted(counts.items())},
             "sumo_version": sumo_version(), "warmup_s": WARMUP_S, "record_s": RECORD_S,
-            "present_every_s": PRESENT_EVERY_S, "keep_fraction": KEEP_FRACTION, "windows_per_sim": WINDOWS_PER_SIM,
+            "present_every_s": PRESENT_EVERY_S, "keep_fraction": KEEP_FRACTION, "windows_per_sim": int(windows_per_sim),
             "simulations": [vars(p) | {"group": p.group} for p in plans]}
     return writer.close(extra_schema={"sumo": made})
