@@ -2,6 +2,7 @@
 
     python benchmarks/known_answer_detection.py                      # demo store, 10 % swap-future, 1 thread
     python benchmarks/known_answer_detection.py --work /tmp/ka       # keep (and reuse) store, run and scores
+    python benchmarks/known_answer_detection.py --engine sumo --quick  # on SUMO city traffic (the SUMO demo's cut)
 
 1. A demo-sized store (``synthesize_store(train=800, val=200, seed=0)``) and a copy whose
    training ego futures are swapped among 10 % of the training scenarios
@@ -48,10 +49,18 @@ LOSSES = ("total", "planning", "prediction", "ego-prediction")
 # --- 1. data ---------------------------------------------------------------------------------
 
 
-def make_store(root: Path, train: int, val: int, seed: int) -> Path:
-    from gradcurriculum.sim.source import synthesize_store
+def make_store(root: Path, train: int, val: int, seed: int, engine: str = "synthetic") -> Path:
+    """The clean store: the family simulator's, or SUMO's cut as ``demo --engine sumo`` cuts it."""
+    if (root / "schema.json").is_file():
+        return root
+    if engine == "sumo":
+        from gradcurriculum.experiments.demo import DEMO_SUMO_WINDOWS_PER_SIM
+        from gradcurriculum.sim.sumo.source import synthesize_store as sumo_store
 
-    if not (root / "schema.json").is_file():
+        sumo_store(root, train, val, seed, workers=2, progress=False, windows_per_sim=DEMO_SUMO_WINDOWS_PER_SIM)
+    else:
+        from gradcurriculum.sim.source import synthesize_store
+
         synthesize_store(root, train=train, val=val, seed=seed, progress=False)
     return root
 
@@ -255,6 +264,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=16, help="Scenarios per scoring pass.")
     ap.add_argument("--kind", default="swap-future", help="Corruption kind (data corrupt --kind).")
+    ap.add_argument("--engine", choices=("synthetic", "sumo"), default="synthetic",
+                    help="Clean store: the family simulator, or SUMO cut as `demo --engine sumo` cuts it.")
     ap.add_argument("--quick", action="store_true",
                     help="Fewer scores (see all_scores) and no hypothesis measurements: for the other kinds.")
     args = ap.parse_args()
@@ -265,7 +276,7 @@ def main() -> None:
     from gradcurriculum.valuation.detect import corrupted_labels, score_detection
 
     t0 = time.perf_counter()
-    clean = make_store(work / "clean", args.train, args.val, args.seed)
+    clean = make_store(work / "clean", args.train, args.val, args.seed, args.engine)
     path, corruption = corrupt(clean, work / f"corrupt-{args.kind}", args.fraction, args.seed, args.kind)
     store = ScenarioStore(path)
     labels = corrupted_labels(store)
@@ -283,7 +294,8 @@ def main() -> None:
 
     first = list_epoch_checkpoints(ckpt.parent)[0][1]
     paths, times = all_scores(store, ckpt, work / f"scores-{args.kind}", args.batch_size, args.quick, first)
-    name = "known_answer_detection" + ("" if args.kind == "swap-future" else f"_{args.kind}")
+    name = ("known_answer_detection" + ("" if args.kind == "swap-future" else f"_{args.kind}")
+            + ("" if args.engine == "synthetic" else f"_{args.engine}"))
     det = score_detection(store, paths, RESULTS / name)
     t_scores = time.perf_counter() - t0
     print(det["markdown"], flush=True)
@@ -302,7 +314,7 @@ def main() -> None:
     result = {
         "command": "python benchmarks/known_answer_detection.py "
                    f"--train {args.train} --val {args.val} --fraction {args.fraction} --seed {args.seed} "
-                   f"--run-seed {args.run_seed} --threads {args.threads} --kind {args.kind}"
+                   f"--run-seed {args.run_seed} --threads {args.threads} --kind {args.kind} --engine {args.engine}"
                    + (" --quick" if args.quick else ""),
         "machine": {"platform": platform.platform(), "threads": args.threads, "torch": torch.__version__},
         "store": {"corruption": corruption, "n_train": len(labels), "n_corrupted": int(labels.sum())},

@@ -37,6 +37,7 @@ def sumo_store(tmp_path_factory):
 
     mp = pytest.MonkeyPatch()
     mp.setattr(sumo, "RECORD_S", 20.0)  # presents in [2, 12] s of the recording: fast
+    mp.setattr(sumo, "MIN_SIMS_PER_SPLIT", 4)  # 2 windows per simulation: the windows these tests were written on
     try:
         return sumo.synthesize_store(tmp_path_factory.mktemp("sumo") / "store", train=8, val=8, seed=0, net=NET,
                                      workers=1, progress=False)
@@ -119,7 +120,7 @@ def test_constant_velocity_goes_straight_at_constant_speed(scenarios):
 
 
 def _follower(ro, max_gap_m=40.0):
-    """An agent behind the ego in its lane at t = 0 that is moving (index or None)."""
+    """The nearest agent behind the ego in its lane at t = 0 that is moving: (index, gap [m]) or None."""
     x, y, yaw = ro.ego[0, :3]
     rel = ro.agent_xy[:, 0] - np.array([x, y])
     lon = rel @ np.array([np.cos(yaw), np.sin(yaw)])
@@ -128,16 +129,15 @@ def _follower(ro, max_gap_m=40.0):
     ok = ro.agent_alive[:, 0] & (lon < -3.0) & (lon > -max_gap_m) & (np.abs(lat) < 1.5) & same_dir \
         & (ro.agent_speed[:, 0] > 1.0)
     cand = np.flatnonzero(ok)
-    return int(cand[np.argmax(lon[cand])]) if cand.size else None
+    return (int(cand[np.argmax(lon[cand])]), float(-lon[cand].max())) if cand.size else None
 
 
 def test_reactive_follower_brakes_for_a_stopped_ego(scenarios):
     stop = StopPlanner()
     nr = run_closed_loop(scenarios, stop, "nonreactive", horizon_s=HORIZON_S)
-    picks = [(k, _follower(ro)) for k, ro in enumerate(nr)]
-    picks = [(k, j) for k, j in picks if j is not None]
+    picks = [(k, f) for k, f in ((k, _follower(ro)) for k, ro in enumerate(nr)) if f is not None]
     assert picks, "no window with a follower in the fixture store"
-    k, j = picks[0]
+    k, (j, _gap) = min(picks, key=lambda p: p[1][1])  # the closest follower: it must react within the horizon
     re = run_closed_loop([scenarios[k]], stop, "reactive", horizon_s=HORIZON_S)[0]
     a, b = nr[k], re
     j_re = int(np.flatnonzero(b.agent_ids == a.agent_ids[j])[0])

@@ -252,6 +252,9 @@ def test_cli_synth_sumo_with_user_net(tmp_path, short_runs):
     assert len(ScenarioStore(tmp_path / "s")) == 8
     res = runner.invoke(app, ["data", "synth", "--net", str(FIXTURE), "--out", str(tmp_path / "t"), "--train", "2"])
     assert res.exit_code != 0 and "--net needs --engine sumo" in res.output
+    res = runner.invoke(app, ["data", "synth", "--windows-per-sim", "5", "--out", str(tmp_path / "u"), "--train", "2"])
+    assert res.exit_code != 0 and "--windows-per-sim needs --engine sumo" in res.output
+    assert not (tmp_path / "u").exists()
     res = runner.invoke(app, ["data", "info", str(tmp_path / "s")])
     assert res.exit_code == 0 and "scenario_type" in res.output
 

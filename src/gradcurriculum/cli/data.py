@@ -91,7 +91,7 @@ def data_synth(
     ),
     windows_per_sim: int = typer.Option(
         None, "--windows-per-sim", min=1,
-        help="sumo: most windows one simulation gives (default 2000, and at most a quarter of the split). Fewer "
+        help="sumo: most windows one simulation gives (default 2000, and at most a tenth of the split). Fewer "
              "means more simulations: more networks and demands per split, slower generation."
     ),
     workers: int = WORKERS,

@@ -21,6 +21,10 @@ from gradcurriculum.experiments.report import build_report
 # scenarios at the same epochs cost the same per pass and did not learn faster (measured: 3,000
 # scenarios x 1.3 epochs gave 4.24 m against 4.05 m for 800 x 5).
 DEMO_TRAIN, DEMO_VAL, DEMO_SEED = 800, 200, 0
+# On SUMO, at most 40 windows per simulation: the 800 training windows come from 20 simulations (each
+# shipped network twice). Measured (the demo recipe, 3 seeds): planADE 3.83 m from 4 simulations, 3.52 from
+# 10, 3.43 from 20 (0.56 x constant velocity, below ridge's 4.39); README, "windows per simulation".
+DEMO_SUMO_WINDOWS_PER_SIM = 40
 
 
 ENGINES = ("synthetic", "sumo")
@@ -35,14 +39,17 @@ def ensure_demo_data(root: Path, workers: int, progress: bool = True, engine: st
     if schema.exists():
         made = json.loads(schema.read_text())
         counts = made.get("counts", {}).get("split", {})
-        if counts == {"train": DEMO_TRAIN, "val": DEMO_VAL} and engine in made:
+        same_sims = engine != "sumo" or made.get("sumo", {}).get("windows_per_sim") == DEMO_SUMO_WINDOWS_PER_SIM
+        if counts == {"train": DEMO_TRAIN, "val": DEMO_VAL} and engine in made and same_sims:
             return data
-        raise FileExistsError(f"{data} holds another dataset ({counts}, not the {engine} demo store); remove it "
-                              "or use another --out")
+        made_with = f", windows per simulation {made['sumo'].get('windows_per_sim')}" if "sumo" in made else ""
+        raise FileExistsError(f"{data} holds another dataset ({counts}{made_with}, not the {engine} demo store); "
+                              "remove it or use another --out")
     if engine == "sumo":
         from gradcurriculum.sim.sumo.source import synthesize_store as sumo_store
 
-        return sumo_store(data, DEMO_TRAIN, DEMO_VAL, DEMO_SEED, workers=workers, progress=progress)
+        return sumo_store(data, DEMO_TRAIN, DEMO_VAL, DEMO_SEED, workers=workers, progress=progress,
+                          windows_per_sim=DEMO_SUMO_WINDOWS_PER_SIM)
     from gradcurriculum.sim.source import synthesize_store
 
     return synthesize_store(data, DEMO_TRAIN, DEMO_VAL, DEMO_SEED, None, workers, progress=progress)

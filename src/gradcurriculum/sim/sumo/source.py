@@ -11,14 +11,15 @@ take consecutive networks of the catalogue from a start drawn per (seed, split),
 simulations of a split cover different networks. It simulates ``WARMUP_S`` + ``RECORD_S`` seconds and
 offers every admissible window (``sim.sumo.windows``): any car as ego, a present every
 ``PRESENT_EVERY_S``. It keeps ``KEEP_FRACTION`` of them, at most ``windows_per_sim`` (default
-``WINDOWS_PER_SIM``) and at most a quarter of the split (``split_cap``: even a small split spans ``MIN_SIMS_PER_SPLIT``
-networks), the first ones of a random order drawn from the same seed; windows of one simulation
-share their ``group`` (they overlap in time), so a split by group never leaks. The split takes
-the windows of simulation 0, then 1, ... until ``num``, so the output does not depend on the
-worker count: the same arguments give the same bytes with 1 or N workers on the same SUMO version
-(``schema.json`` records it). Simulations are planned in rounds from an estimate of their yield;
-the last ones of a round featurise only about what is still needed (``LIMIT_SLACK``), which
-changes nothing kept, since a simulation's windows are a prefix of its random order.
+``WINDOWS_PER_SIM``) and at most a tenth of the split (``split_cap``: even a small split spans
+``MIN_SIMS_PER_SPLIT`` simulations, each of the ten shipped networks once), the first ones of a random
+order drawn from the same seed; windows of one simulation share their ``group`` (they overlap in
+time), so a split by group never leaks. The split takes the windows of simulation 0, then 1, ...
+until ``num``, so the output does not depend on the worker count: the same arguments give the
+same bytes with 1 or N workers on the same SUMO version (``schema.json`` records it). Simulations
+are planned in rounds from an estimate of their yield; the last ones of a round featurise only about
+what is still needed (``LIMIT_SLACK``), which changes nothing kept, since a simulation's windows are a
+prefix of its random order.
 
 Scenario types are the rule-based tags of ``scenario.tags`` (the first matching rule). With
 ``mix`` (type -> share), each simulation fills per-type quotas of its windows (largest
@@ -50,7 +51,10 @@ RECORD_S = 60.0  # [s] recorded; windows are 10 s, so presents span [2, 52] s of
 PRESENT_EVERY_S = 1.0  # [s] between the presents a window may have (traffic lights are polled there)
 KEEP_FRACTION = 0.3  # of a simulation's admissible windows, this share is kept (a car's windows overlap)
 WINDOWS_PER_SIM = 2000  # ... but at most this many
-MIN_SIMS_PER_SPLIT = 4  # ... and at most 1/4 of a split's windows, so even a small split spans 4 networks
+# ... and at most 1/10 of a split's windows: each shipped network once. Measured (the demo recipe, 3 seeds):
+# planADE on 800 windows 3.83 m from 4 simulations, 3.52 from 10; on 4,800 at the same 300 steps 3.81 from 4,
+# 3.47 from 10 or 32 (README, "windows per simulation"). Few simulations overfit their networks.
+MIN_SIMS_PER_SPLIT = 10
 MIX_OVERSAMPLE = 4  # with a mix, featurise and tag up to this many times the kept count to find the types
 MAX_SIMS_PER_1000 = 20  # give up (types too rare) after this many simulations per 1000 windows asked for
 LIMIT_SLACK = 1.15  # a round's last simulation may give 15 % more than the estimate says is still needed
