@@ -68,6 +68,8 @@ def _foreign_run_dir(out, method, seed):
     ("max_parallel=-1", "key 'max_parallel': must be >= 0, got -1"),
     ("closed_loop_replan_every=0", "key 'closed_loop_replan_every': must be >= 1, got 0"),
     ("closed_loop_horizon_s=0", "key 'closed_loop_horizon_s': must be > 0, got 0.0"),
+    ("closed_loop_agents=[replay]", "key 'closed_loop_agents': need distinct modes out of ['nonreactive', 'reactive']"),
+    ("closed_loop_agents=[]", "key 'closed_loop_agents': need distinct modes"),
     ("e_ramp=1", "key 'e_ramp': must be > e_warm (1), got 1"),
 ])
 def test_grid_keys_are_validated(store, tmp_path, override, message):

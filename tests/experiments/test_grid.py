@@ -345,7 +345,8 @@ def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finishe
                               progress=False, replan_every=cfg.closed_loop_replan_every).aggregate
     assert b["constant_velocity", "cls_r"] == pytest.approx(cv["cls_r"]), "the grid's closed-loop settings"
     doc = json.loads((result.out / "baselines" / "metrics.json").read_text())
-    assert doc["closed_loop"] == {"split": "val", "limit": 2, "horizon_s": 2.0, "replan_every": 2}
+    assert doc["closed_loop"] == {"split": "val", "limit": 2, "horizon_s": 2.0, "replan_every": 2,
+                                  "agents": ["nonreactive", "reactive"]}
     assert set(result.results["method"]) == {"uniform"}
     rep = build_report(result.out, tmp_path / "report")
     assert "closed_loop" in {t.name for t in rep.tables}
@@ -356,6 +357,16 @@ def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finishe
     assert "data:image/gif;base64," in (tmp_path / "report" / "report.html").read_text()
     # A store of hand-made (non-synthetic) scenarios cannot be re-simulated: no closed-loop metrics there.
     assert "cls_nr" not in set(finished[1].results["metric"])
+    # closed_loop_agents=[nonreactive] drives that mode only, for the runs and the baselines alike.
+    nr_only = run_grid(load_grid_config("tiny", [f"data={data}", f"out={tmp_path / 'g_nr'}", "methods=[uniform]",
+                                                 "seeds=[1]", "closed_loop=true", "closed_loop_limit=2",
+                                                 "closed_loop_horizon_s=2.0", "closed_loop_agents=[nonreactive]",
+                                                 "train.epochs=1", "progress=false"]))
+    for frame in (nr_only.results, nr_only.baselines):
+        metrics = set(frame["metric"])
+        assert {"cls_nr", "collision_rate_nr", "progress_nr"} <= metrics and not metrics & {"cls_r", "progress_r"}
+    report_nr = build_report(nr_only.out, tmp_path / "report_nr")
+    assert "CLS-R" not in (report_nr.out / "tables" / "closed_loop.md").read_text()
 
 
 def test_sharded_grid_scores_equal_the_one_pass_scores(finished, store, tmp_path):

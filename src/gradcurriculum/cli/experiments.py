@@ -175,7 +175,8 @@ def demo(
     workers: int = typer.Option(2, min=1, help="Processes for data generation and concurrent runs."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars on stderr."),
     engine: str = typer.Option("synthetic", "--engine", help="synthetic (the family simulator) or sumo (city "
-                               "traffic from Eclipse SUMO; needs pip install 'gradcurriculum[sumo]')."),
+                               "traffic from Eclipse SUMO, closed loop non-reactive only; needs pip install "
+                               "'gradcurriculum[sumo]')."),
 ) -> None:
     """The main job: simulate the embedded dataset, run the demo grid, write the report (resumes if interrupted).
 

@@ -25,6 +25,10 @@ DEMO_TRAIN, DEMO_VAL, DEMO_SEED = 800, 200, 0
 # shipped network twice). Measured (the demo recipe, 3 seeds): planADE 3.83 m from 4 simulations, 3.52 from
 # 10, 3.43 from 20 (0.56 x constant velocity, below ridge's 4.39); README, "windows per simulation".
 DEMO_SUMO_WINDOWS_PER_SIM = 40
+# On SUMO the demo's closed loop drives the non-reactive mode only: a reactive SUMO window re-runs its
+# simulation and costs about 3x (16 windows: 43 s against 14.5 s per run), which put the SUMO demo at
+# 18 min 55 s. `run_demo(..., overrides=['closed_loop_agents=[nonreactive,reactive]'])` drives both.
+DEMO_SUMO_OVERRIDES = ["closed_loop_agents=[nonreactive]"]
 
 
 ENGINES = ("synthetic", "sumo")
@@ -63,8 +67,9 @@ def run_demo(out: str | Path = "demo", workers: int = 2, overrides: list[str] | 
     """
     root = Path(out)
     data = ensure_demo_data(root, workers, progress, engine)
+    engine_overrides = DEMO_SUMO_OVERRIDES if engine == "sumo" else []
     cfg = load_grid_config("demo", [f"data={data}", f"out={root / 'runs'}", f"max_parallel={workers}",
-                                    f"progress={str(progress).lower()}", *(overrides or [])])
+                                    f"progress={str(progress).lower()}", *engine_overrides, *(overrides or [])])
     result = run_grid(cfg)
     if result.results.empty:
         return result, None

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from gradcurriculum.experiments.grid.closed_loop import CLOSED_LOOP_AGENTS, _can_resimulate, closed_loop_scores
+from gradcurriculum.experiments.grid.closed_loop import _can_resimulate, closed_loop_scores, driven
 from gradcurriculum.experiments.grid.config import METRICS, GridConfig
 from gradcurriculum.experiments.grid.launch import parallelism
 from gradcurriculum.experiments.grid.results import write_table
@@ -28,7 +28,8 @@ def _closed_loop_settings(cfg: GridConfig, store) -> dict | None:
     if not cfg.closed_loop or not _can_resimulate(store):
         return None
     return {"split": BASELINE_SPLIT, "limit": int(cfg.closed_loop_limit),
-            "horizon_s": float(cfg.closed_loop_horizon_s), "replan_every": int(cfg.closed_loop_replan_every)}
+            "horizon_s": float(cfg.closed_loop_horizon_s), "replan_every": int(cfg.closed_loop_replan_every),
+            "agents": list(cfg.closed_loop_agents)}
 
 
 def _read_baselines(path: Path, content_hash: str) -> dict | None:
@@ -75,7 +76,7 @@ def baseline_closed_loop(cfg: GridConfig, ridge=None) -> dict[str, dict[str, flo
     out: dict[str, dict[str, float]] = {}
     for name, planner in baseline_planners(ridge).items():
         out[name] = {}
-        for agents, suffix in CLOSED_LOOP_AGENTS:
+        for agents, suffix in driven(cfg.closed_loop_agents):
             agg = evaluate_scenarios(scenarios, planner, agents, cfg.closed_loop_horizon_s, workers=workers,
                                      progress=False, replan_every=cfg.closed_loop_replan_every,
                                      batch_size=chunk).aggregate

@@ -23,14 +23,19 @@ def closed_loop_metrics(spec: RunSpec, run_dir: Path, store) -> dict | None:
         return None
     from gradcurriculum.closedloop.evaluate import evaluate_closed_loop
 
-    limit, horizon_s, replan = spec.closed_loop
+    limit, horizon_s, replan, modes = spec.closed_loop
     out = {}
-    for agents, suffix in CLOSED_LOOP_AGENTS:
+    for agents, suffix in driven(modes):
         agg = evaluate_closed_loop(run_dir / "best.ckpt", spec.data, agents=agents, horizon_s=horizon_s,
                                    limit=limit or None, progress=False, replan_every=replan).aggregate
         out |= closed_loop_scores(agg, suffix)
     write_text_atomic(path, json.dumps(out, indent=2) + "\n")
     return out
+
+
+def driven(modes) -> list[tuple[str, str]]:
+    """The (agents mode, metric suffix) pairs of ``modes``, in CLOSED_LOOP_AGENTS' order."""
+    return [(agents, suffix) for agents, suffix in CLOSED_LOOP_AGENTS if agents in set(modes)]
 
 
 def closed_loop_scores(aggregate: dict, suffix: str) -> dict[str, float]:

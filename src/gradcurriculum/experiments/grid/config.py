@@ -68,6 +68,10 @@ class GridConfig:
     closed_loop_limit: int = 16  # validation scenarios (0 = all)
     closed_loop_horizon_s: float = 8.0
     closed_loop_replan_every: int = 2  # planner calls every N steps of 0.1 s
+    # Agent modes driven (CLS-NR, CLS-R). On SUMO stores a reactive window re-runs its simulation and costs
+    # about 3x a non-reactive one (16 windows: 43 s against 14.5 s per run), so `demo --engine sumo` drives
+    # the non-reactive mode only.
+    closed_loop_agents: list[str] = field(default_factory=lambda: ["nonreactive", "reactive"])
     # Training: overrides applied on top of the preset's (key=value, as for `gradcurriculum train`)
     train: list[str] = field(default_factory=list)
     progress: bool = True
@@ -183,6 +187,12 @@ def load_grid_config(preset: str = "tiny", overrides: list[str] | None = None) -
     for key, ok, expected in ranges:
         if not ok:
             raise ConfigError(f"key {key!r}: must be {expected}, got {getattr(cfg, key)!r}")
+    from gradcurriculum.experiments.grid.closed_loop import CLOSED_LOOP_AGENTS
+
+    modes = [m for m, _ in CLOSED_LOOP_AGENTS]
+    agents = list(cfg.closed_loop_agents)
+    if not agents or len(set(agents)) != len(agents) or not set(agents) <= set(modes):
+        raise ConfigError(f"key 'closed_loop_agents': need distinct modes out of {modes}, got {agents}")
     if cfg.data == "???" or cfg.out == "???":
         raise ConfigError("keys 'data' and 'out' are required")
     if len(set(cfg.seeds)) != len(cfg.seeds) or not cfg.seeds:

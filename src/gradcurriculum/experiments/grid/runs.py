@@ -32,7 +32,8 @@ class RunSpec:
     mechanism: str
     spl_start_fraction: float
     threads: int
-    closed_loop: tuple[int, float, int] | None = None  # (limit, horizon [s], replan every N steps)
+    # (limit, horizon [s], replan every N steps, agent modes)
+    closed_loop: tuple[int, float, int, tuple[str, ...]] | None = None
 
 
 @dataclass
@@ -87,8 +88,8 @@ def execute_run(spec: RunSpec) -> RunOutcome:
 
 
 def _spec(cfg: GridConfig, method: str, seed: int, score_files: dict[str, str], run_dir: Path | None = None) -> RunSpec:
-    closed_loop = (cfg.closed_loop_limit, cfg.closed_loop_horizon_s, cfg.closed_loop_replan_every) \
-        if cfg.closed_loop else None
+    closed_loop = (cfg.closed_loop_limit, cfg.closed_loop_horizon_s, cfg.closed_loop_replan_every,
+                   tuple(cfg.closed_loop_agents)) if cfg.closed_loop else None
     return RunSpec(method, seed, str(run_dir or run_dir_of(cfg.out, method, seed)), list(cfg.train), score_files,
                    str(cfg.data), cfg.e_warm, cfg.e_ramp, cfg.w_max, cfg.mechanism, cfg.spl_start_fraction,
                    cfg.threads_per_run, closed_loop)
