@@ -203,11 +203,13 @@ def test_same_bytes_with_one_or_two_workers_and_schema(tmp_path, short_runs):
 
 def test_windows_per_sim_caps_each_simulation(tmp_path, short_runs):
     out = sumo.synthesize_store(tmp_path / "w", train=24, val=0, seed=3, net=FIXTURE, workers=1, progress=False,
-                                windows_per_sim=3)
+                                windows_per_sim=2)
     m = ScenarioStore(out).manifest
     per_sim = m.groupby("group").size()
-    assert len(m) == 24 and per_sim.max() <= 3 and len(per_sim) >= 8  # 24 windows need >= 8 simulations of 3
-    assert json.loads((out / "schema.json").read_text())["sumo"]["windows_per_sim"] == 3
+    # Below the default cap for 24 windows (a tenth: 3), so only the option can hold each simulation to 2.
+    assert sumo.split_cap(24) == 3
+    assert len(m) == 24 and per_sim.max() <= 2 and len(per_sim) >= 12  # 24 windows need >= 12 simulations of 2
+    assert json.loads((out / "schema.json").read_text())["sumo"]["windows_per_sim"] == 2
     with pytest.raises(ValueError, match="windows_per_sim must be a positive integer"):
         next(sumo.generate(4, 0, "train", net=FIXTURE, progress=False, windows_per_sim=0))
 

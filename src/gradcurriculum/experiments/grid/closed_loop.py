@@ -35,7 +35,7 @@ def closed_loop_metrics(spec: RunSpec, run_dir: Path, store) -> dict | None:
 
 def driven(modes) -> list[tuple[str, str]]:
     """The (agents mode, metric suffix) pairs of ``modes``, in CLOSED_LOOP_AGENTS' order."""
-    return [(agents, suffix) for agents, suffix in CLOSED_LOOP_AGENTS if agents in set(modes)]
+    return [(agents, suffix) for agents, suffix in CLOSED_LOOP_AGENTS if agents in modes]
 
 
 def closed_loop_scores(aggregate: dict, suffix: str) -> dict[str, float]:

@@ -63,7 +63,7 @@ class GridConfig:
     # TracIn and loss scores in this many shards on the grid's backend (a GPU each on a Ray cluster with
     # GPUs; valuation/sharded.py); 0: one pass in this process. The scores do not depend on it.
     score_shards: int = 0
-    # Closed loop (synthetic stores only): each finished run is also driven in the simulator
+    # Closed loop (stores it can re-simulate: synthetic or SUMO): each finished run is also driven in the simulator
     closed_loop: bool = False
     closed_loop_limit: int = 16  # validation scenarios (0 = all)
     closed_loop_horizon_s: float = 8.0
