@@ -190,3 +190,62 @@ def sumo_loop_rear_fraction() -> float:
     from gradcurriculum.sim.sumo.windows import REAR_AXLE_FRACTION
 
     return REAR_AXLE_FRACTION
+
+
+def test_a_limit_spreads_the_windows_over_the_simulations(sumo_store, scenarios):
+    # The val split holds 4 simulations x 2 windows, in simulation order: its first 4 rows span 2 of them.
+    firsts = scenarios[:4]
+    assert len({sc.group for sc in firsts}) == 2
+    spread = scenarios_from_store(sumo_store, "val", limit=4)
+    assert len({sc.group for sc in spread}) == 4
+    rows = [sc.row for sc in spread]
+    assert rows == sorted(rows) and set(rows) <= {sc.row for sc in scenarios}
+
+
+def test_a_cached_log_is_the_simulated_one_and_is_not_simulated_again(scenarios, tmp_path, monkeypatch):
+    from gradcurriculum.sim.sumo import simulate as sim_module
+
+    sc = scenarios[0]
+    _, made = sumo_loop.simulate_log(sc.plan, sc.warmup_s, 20.0, cache=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the cached log was simulated again")
+
+    monkeypatch.setattr(sim_module, "simulate", refuse)
+    _, read = sumo_loop.simulate_log(sc.plan, sc.warmup_s, 20.0, cache=tmp_path)
+    for name in ("t", "ids", "vtype", "kind", "size", "xy", "heading", "speed", "valid", "lane"):
+        assert np.array_equal(getattr(read, name), getattr(made, name)), name
+    assert read.lane.dtype == object and isinstance(read.lane[0, 0], str)
+    assert read.routes == made.routes and read.tls_ids == made.tls_ids and read.tls_states == made.tls_states
+    with pytest.raises(AssertionError, match="simulated again"):  # another length is another log
+        sumo_loop.simulate_log(sc.plan, sc.warmup_s, 21.0, cache=tmp_path)
+
+
+def _approach(road, lane: int, stop_past_line_m: float, length: float = 4.5, rear_to_centre: float = 1.2):
+    """A rollout-like ego that drives the last 20 m of ``lane`` and stops with its front bumper
+    ``stop_past_line_m`` past the lane's end (the stop line), every light red."""
+    from types import SimpleNamespace
+
+    xy = road.lane_xy[lane]
+    d = (xy[-1] - xy[-2]) / np.hypot(*(xy[-1] - xy[-2]))
+    front = xy[-1][None] + np.linspace(-20.0, stop_past_line_m, 60)[:, None] * d  # (F, 2)
+    rear = front - (rear_to_centre + length / 2) * d
+    ego = np.zeros((len(front), 6))
+    ego[:, :2], ego[:, 2], ego[:, 3] = rear, np.arctan2(d[1], d[0]), 3.0
+    states = [tuple("r" * 64 for _ in road.tls_ids)] * len(front)
+    return SimpleNamespace(ego=ego, tls_states=states, ego_size=(length, 1.8, rear_to_centre))
+
+
+@pytest.mark.parametrize("past_m, runs", [(-1.0, 0), (0.1, 0), (2.0, 1)])
+def test_a_red_light_is_run_only_when_the_front_passes_the_line(past_m, runs):
+    from gradcurriculum.sim.sumo import load_network
+
+    road = load_network(NET)
+    # A normal lane that ends where a signalised connector starts: its end is a stop line.
+    conn = next(i for i in range(road.num_lanes) if road.lane_internal[i] and road.lane_tls[i] >= 0)
+    lane = next(i for i in range(road.num_lanes) if not road.lane_internal[i]
+                and np.hypot(*(road.lane_xy[i][-1] - road.lane_xy[conn][0])) < 0.5)
+    geo = sumo_loop.SumoMap(road, np.arange(road.num_lanes))
+    # A car stopped 1 m before the line, or 0.1 m past it (SUMO's own stop, tracked), runs no red.
+    assert geo.red_light_runs(_approach(road, lane, past_m)) == runs

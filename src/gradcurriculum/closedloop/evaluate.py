@@ -88,11 +88,12 @@ def _run_chunk(task: tuple[int, int], job: dict) -> list[dict]:
 def evaluate_scenarios(scenarios: list[ClosedLoopScenario], planner: Planner, agents: str = "nonreactive",
                        horizon_s: float = 15.0, workers: int = 1, progress: bool = True, replan_every: int = 1,
                        batch_size: int = BATCH_SIZE, *, backend: str = "local", address: str | None = None,
-                       device: str | torch.device = "cpu") -> ClosedLoopResult:
+                       device: str | torch.device = "cpu", log_cache: str | Path | None = None) -> ClosedLoopResult:
     """Closed-loop metrics of ``planner`` on the given scenarios.
 
     ``backend`` / ``address`` / ``workers``: ``parallel.task_map`` (chunks of ``batch_size`` scenarios, or
-    one SUMO simulation, per job); ``device``: where a GameFormer planner runs (``devices.resolve_device``).
+    one SUMO simulation, per job); ``device``: where a GameFormer planner runs (``devices.resolve_device``);
+    ``log_cache``: a folder for the re-simulated logs of SUMO windows (``sumo_loop.simulate_log``).
     """
     if agents not in AGENT_MODES:
         raise ClosedLoopError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
@@ -109,7 +110,7 @@ def evaluate_scenarios(scenarios: list[ClosedLoopScenario], planner: Planner, ag
         with tqdm(total=len(scenarios), disable=not progress, desc=desc, unit="scenario") as bar:
             rows = evaluate_sumo(scenarios, planner, agents, horizon_s, workers, replan_every, batch_size, bar,
                                  backend=backend, address=address, device=worker_device, threads=threads,
-                                 gpus_per_task=gpus, start=start)
+                                 gpus_per_task=gpus, start=start, log_cache=log_cache)
         df = pd.DataFrame(rows)
         return ClosedLoopResult(df, aggregate(df, agents), {**meta, "engine": "sumo"})
     tasks = [(lo, min(lo + batch_size, len(scenarios))) for lo in range(0, len(scenarios), batch_size)]
@@ -130,7 +131,8 @@ def evaluate_scenarios(scenarios: list[ClosedLoopScenario], planner: Planner, ag
 def evaluate_closed_loop(ckpt_or_planner, data_dir: str | Path, split: str = "val", agents: str = "nonreactive",
                          horizon_s: float = 15.0, limit: int | None = None, workers: int = 1, progress: bool = True,
                          planner: str | None = None, replan_every: int = 1, *, backend: str = "local",
-                         address: str | None = None, device: str | torch.device = "cpu") -> ClosedLoopResult:
+                         address: str | None = None, device: str | torch.device = "cpu",
+                         log_cache: str | Path | None = None) -> ClosedLoopResult:
     """Closed-loop evaluation of a checkpoint (path), a GameFormer network or a ``Planner`` on a store.
 
     ``planner="expert"`` / ``"constant-velocity"`` / ``"constant-acceleration"`` / ``"route-following"`` evaluate a
@@ -142,7 +144,8 @@ def evaluate_closed_loop(ckpt_or_planner, data_dir: str | Path, split: str = "va
     from real data; the engine follows the store's schema) or a
     planner whose features do not match the simulator's, ``CheckpointError`` / ``StoreError``
     for unreadable inputs, ``devices.DeviceError`` for a device this machine lacks. ``backend`` /
-    ``address`` / ``workers`` / ``device``: ``evaluate_scenarios``; a checkpoint is loaded on the CPU.
+    ``address`` / ``workers`` / ``device`` / ``log_cache``: ``evaluate_scenarios``; a checkpoint is loaded on
+    the CPU.
     """
     resolve_device(device)  # a missing CUDA fails before anything is loaded
     if planner in UNFITTED_REFERENCES and ckpt_or_planner is not None:
@@ -159,7 +162,7 @@ def evaluate_closed_loop(ckpt_or_planner, data_dir: str | Path, split: str = "va
         except ValueError as e:
             raise ClosedLoopError(f"{pl.where}: features do not match the simulator's: {e}") from None
     result = evaluate_scenarios(scenarios, pl, agents, horizon_s, workers, progress, replan_every,
-                                backend=backend, address=address, device=device)
+                                backend=backend, address=address, device=device, log_cache=log_cache)
     result.meta.update(data=str(data_dir), split=split,
                        checkpoint=str(ckpt_or_planner) if isinstance(ckpt_or_planner, (str, Path)) else None)
     return result

@@ -69,7 +69,8 @@ def can_resimulate(store) -> bool:
 
 def scenarios_from_store(data_dir: str | Path, split: str = "val", limit: int | None = None) -> list:
     """The scenarios of one split of a synthetic store (``ClosedLoopScenario``) or of a SUMO store
-    (``sumo_loop.SumoScenario``), in store order (the first ``limit``)."""
+    (``sumo_loop.SumoScenario``), in store order: the first ``limit`` (SUMO: ``limit`` spread over the
+    split's simulations, ``sumo_loop.sumo_scenarios_from_store``)."""
     from gradcurriculum.scenario.store import ScenarioStore
 
     store = ScenarioStore(data_dir)

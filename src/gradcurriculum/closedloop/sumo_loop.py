@@ -13,7 +13,8 @@ state), so the loop re-runs it:
   features are checked against the stored row (``ClosedLoopError`` if they differ: another SUMO version, an
   edited net). The log gives the expert (the ego's own future) and, *non-reactive*, every other agent.
 - *non-reactive*: no SUMO runs during the loop, so all windows of a chunk are planned as one batch per step
-  (``SumoWorld``, B scenarios, like ``simulation.ClosedLoopWorld``).
+  (``SumoWorld``, B scenarios of any simulations, like ``simulation.ClosedLoopWorld``). A ``log_cache``
+  folder keeps the re-simulated logs, so the grid re-runs each simulation once for all its runs.
 - *reactive*: SUMO drives everyone else and reacts to the ego. libsumo allows ONE simulation per process, so
   the windows of one simulation are run one after the other in one process (a ``task_map`` task per
   simulation, ``run_group``), in present order: the simulation is started with the stored run's exact
@@ -40,6 +41,8 @@ area from the lanes' widths, lane directions, lane speed limits, stop lines and 
 
 from __future__ import annotations
 
+import hashlib
+import json
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,10 +54,10 @@ from gradcurriculum.closedloop import controller
 from gradcurriculum.closedloop.controller import EgoState
 from gradcurriculum.closedloop.planners import ClosedLoopError, Planner
 from gradcurriculum.closedloop.simulation import AGENT_MODES, DT, PRESENT, ClosedLoopWorld
+from gradcurriculum.io import write_bytes_atomic
 from gradcurriculum.parallel import task_map
 from gradcurriculum.scenario.contract import FIELDS, MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, PEDESTRIAN, RED, UNKNOWN
 from gradcurriculum.scenario.features import WorldScene, extract_features, wrap_angle
-from gradcurriculum.sim.expert import EGO_FRONT
 from gradcurriculum.sim.sumo.events import HardBraking
 from gradcurriculum.sim.sumo.networks import file_sha256
 
@@ -64,6 +67,7 @@ MAP_MARGIN_M = 40.0  # [m] lanes this close to the ego's (executed or logged) pa
 EDGE_EXTENSION_M = 60.0  # [m] lanes that leave the network continue straight (as metrics.EDGE_EXTENSION_M)
 STATE_CHECK_MPS = 1e-3  # [m/s] live vs logged speed at a present: larger means the restart is not exact
 FEATURE_ATOL = 1e-3  # step-0 features vs the stored row
+RED_LIGHT_TOL_M = 0.3  # [m] past the stop line before a red counts as run (metrics.DRIVABLE_TOL_M's size)
 KEEP_ROUTE = 1  # moveToXY mapping: onto the ego's route (2, free mapping, segfaulted libsumo 1.28 on lane changes)
 
 
@@ -106,7 +110,9 @@ def _net_path(root: Path, sim: dict) -> str:
 
 
 def sumo_scenarios_from_store(store, split: str = "val", limit: int | None = None) -> list[SumoScenario]:
-    """The windows of one split of a SUMO store (a ``ScenarioStore``), in store order (the first ``limit``)."""
+    """The windows of one split of a SUMO store (a ``ScenarioStore``), in store order; with ``limit``, that
+    many spread over the split's simulations: the first window of every simulation, then the second, ...
+    (the first ``limit`` in store order would all come from one or two simulations, one network)."""
     from gradcurriculum.sim.sumo.simulate import sumo_version
 
     made = store.schema.get("sumo")
@@ -124,7 +130,7 @@ def sumo_scenarios_from_store(store, split: str = "val", limit: int | None = Non
     rows = store.rows(split)
     if len(rows) == 0:
         raise ClosedLoopError(f"{store.root}: no scenarios in split {split!r}")
-    take = rows if limit is None else rows[: int(limit)]
+    take = rows if limit is None else _spread(rows, store.manifest["sumo_sim"].to_numpy()[rows], int(limit))
     paths: dict = {}
     out = []
     man = store.manifest
@@ -141,6 +147,19 @@ def sumo_scenarios_from_store(store, split: str = "val", limit: int | None = Non
         out.append(SumoScenario(str(m["scenario_id"]), str(m["scenario_type"]), int(r), sim, str(m["sumo_vehicle"]),
                                 float(m["sumo_time_s"]), float(made["warmup_s"]), store.sample(int(r))))
     return out
+
+
+def _spread(rows: np.ndarray, sim: np.ndarray, limit: int) -> np.ndarray:
+    """The first ``limit`` of ``rows`` ordered by (rank within their simulation, first appearance of the
+    simulation), back in store order."""
+    _, first, inverse = np.unique(sim, return_index=True, return_inverse=True)
+    rank = np.zeros(len(rows), dtype=np.int64)
+    seen: dict = {}
+    for i, g in enumerate(inverse):
+        rank[i] = seen.get(g, 0)
+        seen[g] = rank[i] + 1
+    order = np.lexsort((first[inverse], rank))
+    return np.sort(rows[order[:limit]])
 
 
 # ------------------------------------------------------------------------------------------------ the map
@@ -221,18 +240,35 @@ class SumoMap:
         return np.where(inside.any(1), self.point_lane[align.argmax(1)], -1)
 
     def red_light_runs(self, ro) -> int:
-        """Times the ego's front bumper passes from a normal lane onto a signalised connector showing red."""
+        """Times the ego's front bumper passes a stop line (the start of a signalised connector it drives
+        onto from a normal lane) by more than ``RED_LIGHT_TOL_M`` while that connector's light is red.
+
+        SUMO stops a car with its front on the line, and a tracked ego creeps a few cm further. The
+        connector is the one the front is on (``_lane_at``), but near a line the front is within half a lane
+        width of both lanes' points, so the crossing itself is the front's signed distance past the
+        connector's first point, along its first segment, going from <= the tolerance to more.
+        """
         if not ro.tls_states or not len(self.points):
             return 0
+        from gradcurriculum.closedloop.metrics import ego_size
+
+        length, _, rear_to_centre = ego_size(ro)  # the SUMO car's own front, not nuPlan's ego's (0.3-0.7 m longer)
         yaw = ro.ego[:, 2]
-        front = ro.ego[:, :2] + EGO_FRONT * np.stack([np.cos(yaw), np.sin(yaw)], -1)  # (F, 2)
+        front = ro.ego[:, :2] + (rear_to_centre + length / 2) * np.stack([np.cos(yaw), np.sin(yaw)], -1)  # (F, 2)
         lane = self._lane_at(front, yaw)
-        road, count = self.road, 0
+        road, count, entered = self.road, 0, -1
         for f in range(1, len(lane)):
             a, b = lane[f - 1], lane[f]
-            if a < 0 or b < 0 or road.lane_internal[a] or not road.lane_internal[b] or road.lane_tls[b] < 0:
+            if b >= 0 and road.lane_internal[b] and road.lane_tls[b] >= 0 and a >= 0 and not road.lane_internal[a]:
+                entered = b  # the front reached this connector from a normal lane (or is near its line)
+            elif b != entered:
+                entered = -1
+            if entered < 0:
                 continue
-            if road.light_states(ro.tls_states[f], np.array([b]))[0] == RED:
+            xy = road.lane_xy[b]
+            d0 = (xy[1] - xy[0]) / max(float(np.hypot(*(xy[1] - xy[0]))), 1e-9)
+            past = (front[f - 1: f + 1] - xy[0]) @ d0  # (2,) [m] past the line at f - 1, f
+            if past[0] <= RED_LIGHT_TOL_M < past[1] and road.light_states(ro.tls_states[f], np.array([b]))[0] == RED:
                 count += 1
         return count
 
@@ -284,15 +320,35 @@ class SumoRollout:
 
 
 # ------------------------------------------------------------------------------------------------ the log
-def simulate_log(plan: dict, warmup_s: float, record_s: float):
-    """(road, Recording) of the stored simulation re-run for ``record_s`` seconds, lights at every frame."""
+LOG_CACHE_VERSION = 1  # bump when what a re-simulated log holds changes
+
+
+def simulate_log(plan: dict, warmup_s: float, record_s: float, cache: str | Path | None = None):
+    """(road, Recording) of the stored simulation re-run for ``record_s`` seconds, lights at every frame.
+
+    ``cache``: a folder of logs already re-simulated (``<key>.npz``, the key hashes the plan, its network's
+    sha256, the seconds and the SUMO version): a log found there is loaded instead of re-run, one made
+    here is written there (atomically, so runs that share the folder never read half a file). A grid
+    drives every run's checkpoint on the same windows, so each simulation is re-run once per grid.
+    """
     from gradcurriculum.sim.sumo.demand import DemandSpec
     from gradcurriculum.sim.sumo.networks import load_network
-    from gradcurriculum.sim.sumo.simulate import simulate
+    from gradcurriculum.sim.sumo.simulate import load_recording, recording_bytes, simulate, sumo_version
 
     road = load_network(plan["net_path"])
+    path = None
+    if cache is not None:
+        key = json.dumps({"v": LOG_CACHE_VERSION, "sumo": sumo_version(), "warmup_s": float(warmup_s),
+                          "record_s": float(record_s), **{k: v for k, v in plan.items() if k != "net_path"}},
+                         sort_keys=True)
+        path = Path(cache) / f"{hashlib.blake2b(key.encode(), digest_size=12).hexdigest()}.npz"
+        if path.is_file():
+            return road, load_recording(path)
     rec = simulate(plan["net_path"], road, DemandSpec(**plan["demand"]), warmup_s, record_s, tls_every=1,
                    sumo_seed=int(plan["sumo_seed"]))
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_bytes_atomic(path, recording_bytes(rec))
     return road, rec
 
 
@@ -703,19 +759,40 @@ def _groups(scenarios: list[SumoScenario]) -> dict:
     return out
 
 
+def record_seconds(scenarios: list[SumoScenario], horizon_s: float) -> dict:
+    """{simulation group: [s] its log's length}, over all of its windows among ``scenarios`` (``log_seconds``)."""
+    return {g: log_seconds([scenarios[k] for k in ks], horizon_s) for g, ks in _groups(scenarios).items()}
+
+
+def _logs(scenarios: list[SumoScenario], record_s: dict, cache: str | Path | None) -> dict:
+    """{group: (road, Recording)} of every simulation the windows come from."""
+    first = {sc.group: sc for sc in reversed(scenarios)}
+    return {g: simulate_log(sc.plan, sc.warmup_s, record_s[g], cache) for g, sc in first.items()}
+
+
+def run_nonreactive(scenarios: list[SumoScenario], planner: Planner, horizon_s: float = 15.0,
+                    replan_every: int = 1, batch_size: int = 16, record_s: dict | None = None,
+                    log_cache: str | Path | None = None) -> list[SumoRollout]:
+    """Non-reactive rollouts, in order: windows of any simulations, ``batch_size`` per planner call."""
+    record_s = record_s or record_seconds(scenarios, horizon_s)
+    logs = _logs(scenarios, record_s, log_cache)
+    out = []
+    for lo in range(0, len(scenarios), batch_size):
+        out += SumoWorld(scenarios[lo: lo + batch_size], logs, "nonreactive", horizon_s).run(planner, replan_every)
+    return out
+
+
 def run_group(scenarios: list[SumoScenario], planner: Planner, agents: str = "nonreactive",
-              horizon_s: float = 15.0, replan_every: int = 1, batch_size: int = 16) -> list[SumoRollout]:
+              horizon_s: float = 15.0, replan_every: int = 1, batch_size: int = 16,
+              log_cache: str | Path | None = None) -> list[SumoRollout]:
     """Rollouts of windows of ONE simulation, in order (one log re-simulation; reactive: one live SUMO)."""
     if len({sc.group for sc in scenarios}) != 1:
         raise ValueError("run_group takes the windows of one simulation")
+    if agents == "nonreactive":
+        return run_nonreactive(scenarios, planner, horizon_s, replan_every, batch_size, log_cache=log_cache)
     sc0 = scenarios[0]
     record_s = log_seconds(scenarios, horizon_s)
-    logs = {sc0.group: simulate_log(sc0.plan, sc0.warmup_s, record_s)}
-    if agents == "nonreactive":
-        out = []
-        for lo in range(0, len(scenarios), batch_size):
-            out += SumoWorld(scenarios[lo: lo + batch_size], logs, agents, horizon_s).run(planner, replan_every)
-        return out
+    logs = _logs(scenarios, {sc0.group: record_s}, log_cache)
     road, rec = logs[sc0.group]
     order = sorted(range(len(scenarios)), key=lambda k: scenarios[k].time_s)
     out: list = [None] * len(scenarios)
@@ -734,17 +811,23 @@ def run_group(scenarios: list[SumoScenario], planner: Planner, agents: str = "no
 
 
 def run_sumo_closed_loop(scenarios: list[SumoScenario], planner: Planner, agents: str = "nonreactive",
-                         horizon_s: float = 15.0, replan_every: int = 1) -> list[SumoRollout]:
-    """Closed-loop rollouts of SUMO windows in this process, in the given order (simulation by simulation)."""
+                         horizon_s: float = 15.0, replan_every: int = 1,
+                         log_cache: str | Path | None = None) -> list[SumoRollout]:
+    """Closed-loop rollouts of SUMO windows in this process, in the given order (reactive: simulation by
+    simulation; non-reactive: all windows batched, whatever simulations they come from)."""
+    if agents == "nonreactive":
+        return run_nonreactive(scenarios, planner, horizon_s, replan_every, log_cache=log_cache)
     out: list = [None] * len(scenarios)
     for ks in _groups(scenarios).values():
-        for k, ro in zip(ks, run_group([scenarios[k] for k in ks], planner, agents, horizon_s, replan_every)):
+        rollouts = run_group([scenarios[k] for k in ks], planner, agents, horizon_s, replan_every, log_cache=log_cache)
+        for k, ro in zip(ks, rollouts):
             out[k] = ro
     return out
 
 
-def _group_task(scenarios: list[SumoScenario], job: dict) -> list[dict]:
-    """Metric rows of one simulation's windows (a task map job; ``job`` is the map's shared value)."""
+def _task(scenarios: list[SumoScenario], job: dict) -> list[dict]:
+    """Metric rows of some windows (a task map job; ``job`` is the map's shared value): non-reactive any
+    windows, reactive the windows of one simulation."""
     from gradcurriculum.closedloop.evaluate import on_device
     from gradcurriculum.closedloop.metrics import scenario_metrics
 
@@ -753,29 +836,42 @@ def _group_task(scenarios: list[SumoScenario], job: dict) -> list[dict]:
 
         torch.set_num_threads(job["threads"])
     planner = on_device(job["planner"], job["device"])
-    rollouts = run_group(scenarios, planner, job["agents"], job["horizon_s"], job["replan_every"], job["batch_size"])
+    if job["agents"] == "nonreactive":
+        rollouts = run_nonreactive(scenarios, planner, job["horizon_s"], job["replan_every"], job["batch_size"],
+                                   job["record_s"], job["log_cache"])
+    else:
+        rollouts = run_group(scenarios, planner, job["agents"], job["horizon_s"], job["replan_every"],
+                             job["batch_size"], job["log_cache"])
     return [scenario_metrics(r) for r in rollouts]
 
 
 def evaluate_sumo(scenarios: list[SumoScenario], planner: Planner, agents: str, horizon_s: float, workers: int,
                   replan_every: int, batch_size: int, bar=None, *, backend: str = "local", address: str | None = None,
                   device: str = "cpu", threads: int | None = None, gpus_per_task: float = 0,
-                  start: str = "fork") -> list[dict]:
-    """Metric rows of the windows in the given order: one ``task_map`` task per simulation.
+                  start: str = "fork", log_cache: str | Path | None = None) -> list[dict]:
+    """Metric rows of the windows in the given order.
 
-    ``backend`` / ``address`` / ``workers``: ``parallel.task_map`` (the planner and options are its ``shared``
-    value, sent once); ``device``: where each worker runs a GameFormer planner (``evaluate.on_device``);
-    ``threads``: torch threads per task (default: 1 with several workers, else unchanged).
+    Tasks: reactive, one per simulation (libsumo runs one simulation per process); non-reactive, chunks
+    of at most ``batch_size`` windows, as many as ``workers`` (their logs are re-simulated, or read from
+    ``log_cache``, by each task that needs them). ``backend`` / ``address`` / ``workers``:
+    ``parallel.task_map`` (the planner and options are its ``shared`` value, sent once); ``device``: where
+    each worker runs a GameFormer planner (``evaluate.on_device``); ``threads``: torch threads per task
+    (default: 1 with several workers, else unchanged).
     """
-    groups = list(_groups(scenarios).values())
+    if agents == "nonreactive":
+        size = min(batch_size, max(1, -(-len(scenarios) // max(1, int(workers)))))
+        tasks = [list(range(lo, min(lo + size, len(scenarios)))) for lo in range(0, len(scenarios), size)]
+    else:
+        tasks = list(_groups(scenarios).values())
     if threads is None:
         threads = 1 if workers > 1 else 0
     job = dict(planner=planner, agents=agents, horizon_s=horizon_s, replan_every=replan_every,
-               batch_size=batch_size, threads=threads, device=device)
+               batch_size=batch_size, threads=threads, device=device,
+               record_s=record_seconds(scenarios, horizon_s), log_cache=None if log_cache is None else str(log_cache))
     rows: list = [None] * len(scenarios)
-    with task_map(backend, min(int(workers), max(1, len(groups))), address, shared=job, gpus_per_task=gpus_per_task,
+    with task_map(backend, min(int(workers), max(1, len(tasks))), address, shared=job, gpus_per_task=gpus_per_task,
                   start=start) as imap:
-        for ks, chunk in zip(groups, imap(_group_task, [[scenarios[k] for k in ks] for ks in groups])):
+        for ks, chunk in zip(tasks, imap(_task, [[scenarios[k] for k in ks] for ks in tasks])):
             for k, row in zip(ks, chunk):
                 rows[k] = row
             if bar is not None:

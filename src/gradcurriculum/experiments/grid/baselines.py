@@ -15,6 +15,7 @@ from gradcurriculum.experiments.grid.closed_loop import _can_resimulate, closed_
 from gradcurriculum.experiments.grid.config import METRICS, GridConfig
 from gradcurriculum.experiments.grid.launch import parallelism
 from gradcurriculum.experiments.grid.results import write_table
+from gradcurriculum.experiments.grid.runs import closed_loop_log_dir
 from gradcurriculum.io import write_json_atomic, write_text_atomic
 
 BASELINES_DIR = "baselines"
@@ -79,7 +80,7 @@ def baseline_closed_loop(cfg: GridConfig, ridge=None) -> dict[str, dict[str, flo
         for agents, suffix in driven(cfg.closed_loop_agents):
             agg = evaluate_scenarios(scenarios, planner, agents, cfg.closed_loop_horizon_s, workers=workers,
                                      progress=False, replan_every=cfg.closed_loop_replan_every,
-                                     batch_size=chunk).aggregate
+                                     batch_size=chunk, log_cache=closed_loop_log_dir(cfg.out)).aggregate
             out[name] |= closed_loop_scores(agg, suffix)
     return out
 

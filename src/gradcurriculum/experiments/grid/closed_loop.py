@@ -27,7 +27,8 @@ def closed_loop_metrics(spec: RunSpec, run_dir: Path, store) -> dict | None:
     out = {}
     for agents, suffix in driven(modes):
         agg = evaluate_closed_loop(run_dir / "best.ckpt", spec.data, agents=agents, horizon_s=horizon_s,
-                                   limit=limit or None, progress=False, replan_every=replan).aggregate
+                                   limit=limit or None, progress=False, replan_every=replan,
+                                   log_cache=spec.closed_loop_logs).aggregate
         out |= closed_loop_scores(agg, suffix)
     write_text_atomic(path, json.dumps(out, indent=2) + "\n")
     return out

@@ -34,6 +34,7 @@ class RunSpec:
     threads: int
     # (limit, horizon [s], replan every N steps, agent modes)
     closed_loop: tuple[int, float, int, tuple[str, ...]] | None = None
+    closed_loop_logs: str | None = None  # folder of re-simulated SUMO logs, shared by the grid's runs
 
 
 @dataclass
@@ -92,7 +93,12 @@ def _spec(cfg: GridConfig, method: str, seed: int, score_files: dict[str, str], 
                    tuple(cfg.closed_loop_agents)) if cfg.closed_loop else None
     return RunSpec(method, seed, str(run_dir or run_dir_of(cfg.out, method, seed)), list(cfg.train), score_files,
                    str(cfg.data), cfg.e_warm, cfg.e_ramp, cfg.w_max, cfg.mechanism, cfg.spl_start_fraction,
-                   cfg.threads_per_run, closed_loop)
+                   cfg.threads_per_run, closed_loop, str(closed_loop_log_dir(cfg.out)))
+
+
+def closed_loop_log_dir(out: str | Path) -> Path:
+    """Where a grid keeps the re-simulated logs of its SUMO closed-loop windows (``sumo_loop.simulate_log``)."""
+    return Path(out) / "closed_loop_logs"
 
 
 def read_score_norm(path: str | Path, store) -> pd.Series:

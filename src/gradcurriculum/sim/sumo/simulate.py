@@ -20,6 +20,8 @@ the heading) and the heading in radians counter-clockwise from east.
 
 from __future__ import annotations
 
+import io
+import json
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +79,30 @@ class Recording:
     routes: dict[str, tuple[str, ...]]  # vehicle id -> its route's edges
     tls_ids: tuple[str, ...]
     tls_states: dict[int, tuple[str, ...]]  # frame -> one state string per tls_ids entry
+
+
+_ARRAYS = ("t", "ids", "vtype", "kind", "size", "xy", "heading", "speed", "valid", "lane")
+_OBJECT = ("vtype", "lane")  # object arrays of str, stored as fixed-width unicode (``ids`` is unicode already)
+
+
+def recording_bytes(rec: Recording) -> bytes:
+    """A ``Recording`` as .npz bytes, without pickles (str arrays as unicode; routes, lights as JSON)."""
+    arrays = {k: np.asarray(getattr(rec, k), dtype=str) if k in _OBJECT else getattr(rec, k) for k in _ARRAYS}
+    extra = {"routes": {v: list(r) for v, r in rec.routes.items()}, "tls_ids": list(rec.tls_ids),
+             "tls_states": {str(k): list(v) for k, v in rec.tls_states.items()}}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays, extra=np.array(json.dumps(extra)))
+    return buf.getvalue()
+
+
+def load_recording(path: str | Path) -> Recording:
+    """The ``Recording`` that ``recording_bytes`` wrote to ``path`` (loaded with ``allow_pickle=False``)."""
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k].astype(object) if k in _OBJECT else z[k] for k in _ARRAYS}
+        extra = json.loads(str(z["extra"]))
+    return Recording(**arrays, routes={v: tuple(r) for v, r in extra["routes"].items()},
+                    tls_ids=tuple(extra["tls_ids"]),
+                    tls_states={int(k): tuple(v) for k, v in extra["tls_states"].items()})
 
 
 def import_libsumo():
