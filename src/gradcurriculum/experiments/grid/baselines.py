@@ -64,15 +64,16 @@ def _ridge_of(folder: Path, doc: dict | None, store):
     return ridge
 
 
-def baseline_closed_loop(cfg: GridConfig, ridge=None) -> dict[str, dict[str, float]]:
+def baseline_closed_loop(cfg: GridConfig, ridge=None, workers: int | None = None) -> dict[str, dict[str, float]]:
     """{baseline: cls_nr, cls_r, collision_rate_nr, ...} on the grid's closed-loop scenarios and settings.
 
-    The scenarios are split in one chunk per worker (a scenario's result depends on neither).
+    The scenarios are split in one chunk per worker (a scenario's result depends on neither); ``workers``
+    defaults to the grid's parallelism.
     """
     from gradcurriculum.closedloop import baseline_planners, evaluate_scenarios, scenarios_from_store
 
     scenarios = scenarios_from_store(cfg.data, BASELINE_SPLIT, cfg.closed_loop_limit or None)
-    workers = max(1, min(parallelism(cfg), len(scenarios)))
+    workers = max(1, min(workers or parallelism(cfg), len(scenarios)))
     chunk = -(-len(scenarios) // workers)  # ceil(n / workers) scenarios per chunk
     out: dict[str, dict[str, float]] = {}
     for name, planner in baseline_planners(ridge).items():
@@ -96,13 +97,14 @@ def baselines_table(doc: dict) -> pd.DataFrame:
     return pd.DataFrame(rows, columns=["baseline", "metric", "value"])
 
 
-def grid_baselines(cfg: GridConfig) -> pd.DataFrame:
+def grid_baselines(cfg: GridConfig, workers: int | None = None) -> pd.DataFrame:
     """The reference planners of ``planner.baselines`` on the grid's store, computed once per store.
 
     Writes ``<out>/baselines/metrics.json`` (validation metrics, the ridge's lambda, the store's
     content hash, closed-loop scores and their settings), ``<out>/baselines/ridge.npz`` and the
     tidy ``<out>/baselines.parquet``. A record of the same store is reused; the closed loop
-    (synthetic stores, ``closed_loop=True``) is rerun only when its settings changed.
+    (synthetic stores, ``closed_loop=True``) is rerun only when its settings changed, on ``workers`` processes
+    (``baseline_closed_loop``).
     """
     from gradcurriculum.scenario.store import ScenarioStore
     from gradcurriculum.training.evaluate import evaluate_baselines
@@ -125,7 +127,7 @@ def grid_baselines(cfg: GridConfig) -> pd.DataFrame:
             doc["wall_s"]["open_loop"] = time.time() - t0
         if closed_loop_needed:
             t1 = time.time()
-            doc["closed_loop_metrics"] = baseline_closed_loop(cfg, ridge)
+            doc["closed_loop_metrics"] = baseline_closed_loop(cfg, ridge, workers)
             doc["closed_loop"] = closed
             doc.setdefault("wall_s", {})["closed_loop"] = time.time() - t1
         write_json_atomic(folder / "metrics.json", doc)
@@ -134,12 +136,12 @@ def grid_baselines(cfg: GridConfig) -> pd.DataFrame:
     return table
 
 
-def baselines_or_failure(cfg: GridConfig) -> tuple[pd.DataFrame, str | None]:
+def baselines_or_failure(cfg: GridConfig, workers: int | None = None) -> tuple[pd.DataFrame, str | None]:
     """``grid_baselines``, or (an empty table, the error) recorded in ``<out>/baselines/FAILED``: like a
     failed run, failed baselines do not stop the grid, and no stale ``baselines.parquet`` is left behind."""
     folder = Path(cfg.out) / BASELINES_DIR
     try:
-        table = grid_baselines(cfg)
+        table = grid_baselines(cfg, workers)
     except Exception as e:  # noqa: BLE001 - reported, the grid goes on
         message = f"{type(e).__name__}: {e}"
         (Path(cfg.out) / "baselines.parquet").unlink(missing_ok=True)

@@ -29,6 +29,11 @@ def scores_to_compute(methods: list[str]) -> set[str]:
     return need | {"loss"} if "tracin" in need else need
 
 
+def needs_reference_run(cfg: GridConfig, need: set[str]) -> bool:
+    """Whether the grid trains its own reference model (scores other than metadata, no checkpoint given)."""
+    return bool(need - {"metadata"}) and not cfg.reference_ckpt
+
+
 def reference_checkpoint(cfg: GridConfig, need: set[str]) -> tuple[Path | None, list[RunOutcome]]:
     """The checkpoint scores come from: given, or the uniform run of the first seed (trained first)."""
     if not need - {"metadata"}:

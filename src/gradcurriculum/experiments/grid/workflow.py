@@ -13,18 +13,20 @@ import pandas as pd
 from omegaconf import OmegaConf
 
 from gradcurriculum.experiments.grid.baselines import baselines_or_failure
-from gradcurriculum.experiments.grid.config import KNOWN_ANSWER, GridConfig, GridError
-from gradcurriculum.experiments.grid.launch import launch
+from gradcurriculum.experiments.grid.config import KNOWN_ANSWER, GridConfig, GridError, GridRunError
+from gradcurriculum.experiments.grid.launch import launch, parallelism
 from gradcurriculum.experiments.grid.results import collect, write_table
 from gradcurriculum.experiments.grid.runs import RunOutcome, _spec
 from gradcurriculum.experiments.grid.scoring import (
     compute_scores,
     needed_scores,
+    needs_reference_run,
     reference_checkpoint,
     scores_to_compute,
 )
 from gradcurriculum.experiments.methods import get_method
 from gradcurriculum.io import write_text_atomic
+from gradcurriculum.parallel import task_map
 
 
 @dataclass
@@ -105,12 +107,19 @@ def run_grid(cfg: GridConfig) -> GridResult:
     check_grid_dir(cfg)
     need = scores_to_compute(cfg.methods)
 
-    # 1. The reference model, and 2. the scores every curriculum reads (computed once, shared).
-    ckpt, outcomes = reference_checkpoint(cfg, need)
+    # 1. The reference model and the reference planners (once per store), side by side where two cores are
+    # free (the reference run trains on threads_per_run of them); 2. the scores every curriculum reads.
+    if cfg.backend == "local" and parallelism(cfg) >= 2 and needs_reference_run(cfg, need):
+        with task_map("local", 2, start="spawn", in_flight=1) as imap:
+            reference, (baselines, baselines_error) = imap(_first_stage, [("reference", cfg, need),
+                                                                          ("baselines", cfg, need)])
+        if isinstance(reference, GridRunError):
+            raise reference
+        ckpt, outcomes = reference
+    else:
+        ckpt, outcomes = reference_checkpoint(cfg, need)
+        baselines, baselines_error = baselines_or_failure(cfg)
     score_files = compute_scores(cfg, need, ckpt)
-
-    # The reference planners, once per store (before the launcher, so they have the cores to themselves).
-    baselines, baselines_error = baselines_or_failure(cfg)
 
     # 3. Every other run, through the launcher; DONE runs return at once, others resume.
     done_already = {(o.method, o.seed) for o in outcomes}
@@ -126,6 +135,17 @@ def run_grid(cfg: GridConfig) -> GridResult:
     # 5. What the report shows that needs the store or the planner, so that the report only renders.
     report_artifacts(cfg, results)
     return GridResult(Path(cfg.out), outcomes, results, curves, time.time() - t0, baselines, baselines_error)
+
+
+def _first_stage(item: tuple[str, GridConfig, set[str]]):
+    """The reference run or the baselines (one core: the other one trains), as a task of ``run_grid``'s map."""
+    stage, cfg, need = item
+    if stage == "baselines":
+        return baselines_or_failure(cfg, workers=1)
+    try:
+        return reference_checkpoint(cfg, need)
+    except GridRunError as e:  # raised again by run_grid, as a serial grid raises it
+        return e
 
 
 def report_artifacts(cfg: GridConfig, results: pd.DataFrame) -> dict:
