@@ -264,7 +264,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=16, help="Scenarios per scoring pass.")
     ap.add_argument("--kind", default="swap-future", help="Corruption kind (data corrupt --kind).")
-    ap.add_argument("--engine", choices=("synthetic", "sumo"), default="synthetic",
+    ap.add_argument("--engine", choices=("synthetic", "sumo"), default="sumo",
                     help="Clean store: the family simulator, or SUMO cut as `demo --engine sumo` cuts it.")
     ap.add_argument("--quick", action="store_true",
                     help="Fewer scores (see all_scores) and no hypothesis measurements: for the other kinds.")

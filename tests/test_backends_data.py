@@ -65,7 +65,7 @@ def test_synth_family_engine_is_byte_identical_on_ray(local_ray, tmp_path, backe
     spy, seen = backends_used
     spy("gradcurriculum.sim.source")
     # 150 train scenarios = 3 blocks of 64: several jobs in flight on both backends.
-    args = ("--train", "150", "--val", "8", "--seed", "3")
+    args = ("--engine", "synthetic", "--train", "150", "--val", "8", "--seed", "3")
     synth(tmp_path / "local", "local", *args)
     synth(tmp_path / "ray", "ray", *args)
     assert seen == ["local", "local", "ray", "ray"], "one task map per split, on the backend asked for"

@@ -25,6 +25,6 @@ def test_a_sumo_demo_store_cut_from_other_simulations_is_refused_not_reused(tmp_
 
 def test_a_family_demo_store_is_reused_and_another_engine_refused(tmp_path):
     _schema(tmp_path, synthetic={"seed": 0})
-    assert ensure_demo_data(tmp_path, workers=1) == tmp_path / "data"
+    assert ensure_demo_data(tmp_path, workers=1, engine="synthetic") == tmp_path / "data"
     with pytest.raises(FileExistsError, match="not the sumo demo store"):
-        ensure_demo_data(tmp_path, workers=1, engine="sumo")
+        ensure_demo_data(tmp_path, workers=1)  # the default engine is SUMO

@@ -179,13 +179,13 @@ def test_demo_exit_code_follows_the_runs(monkeypatch, tmp_path, failed, code):
     seen = {}
 
     def fake_run_demo(out, workers, progress=True, engine="synthetic"):
-        seen["progress"] = progress
+        seen["progress"], seen["engine"] = progress, engine
         return _fake_result(Path(out) / "runs", failed), Path(out) / "report" / "report.html"
 
     monkeypatch.setattr(demo, "run_demo", fake_run_demo)
     r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--no-progress"])
     assert r.exit_code == code, r.output
-    assert seen["progress"] is False
+    assert seen["progress"] is False and seen["engine"] == "sumo"  # the default engine
     assert ("failed: method=metadata seed=1: ValueError: broken on purpose" in r.output) == failed
     r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--workers", "0"])
     assert r.exit_code == 2 and "--workers" in r.output

@@ -176,7 +176,8 @@ def test_info_reports_groups(logs_store):
 
 def test_progress_switch_on_synth_and_imports(small_store, tmp_path):
     for flag, shown in (("--progress", True), ("--no-progress", False)):
-        r = invoke("synth", "--out", tmp_path / flag, "--train", 2, "--val", 1, "--workers", 1, flag)
+        r = invoke("synth", "--engine", "synthetic", "--out", tmp_path / flag, "--train", 2, "--val", 1,
+                   "--workers", 1, flag)
         assert ("synthetic train" in r.output) is shown, r.output
     invoke("export-npz", small_store[0], "--out", tmp_path / "npz")
     for flag, shown in (("--progress", True), ("--no-progress", False)):

@@ -152,11 +152,11 @@ def test_cli_data_synth(tmp_path):
     from gradcurriculum.cli import app
 
     out = tmp_path / "cli"
-    res = CliRunner().invoke(app, ["data", "synth", "--out", str(out), "--train", "6", "--val", "2",
-                                   "--workers", "1", "--mix", "lead_hard_braking=1"])
+    res = CliRunner().invoke(app, ["data", "synth", "--engine", "synthetic", "--out", str(out), "--train", "6",
+                                   "--val", "2", "--workers", "1", "--mix", "lead_hard_braking=1"])
     assert res.exit_code == 0, res.output
     schema = json.loads((out / "schema.json").read_text())
     assert schema["counts"]["split"] == {"train": 6, "val": 2}
-    bad = CliRunner().invoke(app, ["data", "synth", "--out", str(tmp_path / "bad"), "--train", "1", "--val", "0",
-                                   "--mix", "flying_car=1"])
+    bad = CliRunner().invoke(app, ["data", "synth", "--engine", "synthetic", "--out", str(tmp_path / "bad"),
+                                   "--train", "1", "--val", "0", "--mix", "flying_car=1"])
     assert bad.exit_code != 0 and "flying_car" in bad.output

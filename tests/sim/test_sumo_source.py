@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-libsumo = pytest.importorskip("libsumo", reason="libsumo not installed (pip install 'gradcurriculum[sumo]')")
+libsumo = pytest.importorskip("libsumo", reason="libsumo not installed (pip install libsumo==1.28.0)")
 
 from shapely.geometry import Point, Polygon  # noqa: E402
 
@@ -252,9 +252,10 @@ def test_cli_synth_sumo_with_user_net(tmp_path, short_runs):
                               str(tmp_path / "s"), "--train", "6", "--val", "2", "--workers", "1", "--no-progress"])
     assert res.exit_code == 0, res.output
     assert len(ScenarioStore(tmp_path / "s")) == 8
-    res = runner.invoke(app, ["data", "synth", "--net", str(FIXTURE), "--out", str(tmp_path / "t"), "--train", "2"])
+    family = ["data", "synth", "--engine", "synthetic", "--train", "2"]
+    res = runner.invoke(app, [*family, "--net", str(FIXTURE), "--out", str(tmp_path / "t")])
     assert res.exit_code != 0 and "--net needs --engine sumo" in res.output
-    res = runner.invoke(app, ["data", "synth", "--windows-per-sim", "5", "--out", str(tmp_path / "u"), "--train", "2"])
+    res = runner.invoke(app, [*family, "--windows-per-sim", "5", "--out", str(tmp_path / "u")])
     assert res.exit_code != 0 and "--windows-per-sim needs --engine sumo" in res.output
     assert not (tmp_path / "u").exists()
     res = runner.invoke(app, ["data", "info", str(tmp_path / "s")])
@@ -284,3 +285,30 @@ def test_scripted_hard_brakes(road, monkeypatch):
     assert _hard_spans(braking, events.BRAKE_MPS2[1] + 0.3) == 0
     # The draws are a pure function of (seed, step, vehicle): a re-run makes the same choices.
     assert events._uniforms(3, 120, "v7") == events._uniforms(3, 120, "v7") != events._uniforms(3, 130, "v7")
+
+
+def _same_edge_lane_changes(rec) -> int:
+    """Frames where a car moves from one lane of a street to another lane of the same street."""
+    n = 0
+    for i in np.flatnonzero(np.char.startswith(rec.vtype.astype(str), "passenger")):
+        lanes = [ln for ln in rec.lane[i][rec.valid[i]] if ln and not ln.startswith(":")]
+        n += sum(a != b and a.rsplit("_", 1)[0] == b.rsplit("_", 1)[0] for a, b in zip(lanes, lanes[1:]))
+    return n
+
+
+def test_scripted_cut_ins(monkeypatch):
+    from gradcurriculum.sim.sumo import events
+
+    # A shipped network with two-lane streets (the fixture's are too short to cut in safely).
+    plan = sumo.sim_plan(0, "train", 0)
+    assert "_l2_" in plan.net_name
+    net = load_network(plan.net_path)
+    demand = DemandSpec(**plan.demand)
+    monkeypatch.setattr(events, "BRAKE_PROB_PER_S", 0.0)
+    monkeypatch.setattr(events, "CUT_IN_PROB_PER_S", 0.0)
+    calm = simulate(plan.net_path, net, demand, warmup_s=10.0, record_s=30.0, sumo_seed=plan.sumo_seed)
+    monkeypatch.setattr(events, "CUT_IN_PROB_PER_S", 1.0)
+    cutting = simulate(plan.net_path, net, demand, warmup_s=10.0, record_s=30.0, sumo_seed=plan.sumo_seed)
+    # SUMO's own drivers change lanes now and then; the scripted cut-ins add more.
+    assert _same_edge_lane_changes(cutting) >= _same_edge_lane_changes(calm) + 5
+    assert events._uniforms(3, 120, "v7", "cut_in") != events._uniforms(3, 120, "v7")  # draws of their own

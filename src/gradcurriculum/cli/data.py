@@ -9,6 +9,7 @@ import typer
 from gradcurriculum.cli._common import ADDRESS, BACKEND, echo_json, fail
 from gradcurriculum.scenario.contract import SPLITS
 from gradcurriculum.scenario.splits import SPLIT_BY, SplitError
+from gradcurriculum.sim import DEFAULT_ENGINE, ENGINES
 
 app = typer.Typer(help="Create, import, split, merge, filter, export and inspect stores.", no_args_is_help=True)
 
@@ -60,9 +61,6 @@ def _split_spec(val_fraction: float | None, by: str, seed: int, split: str | Non
     return SplitSpec(val_fraction, by, seed)
 
 
-ENGINES = ("synthetic", "sumo")
-
-
 def _engine_choice(value: str) -> str:
     if value not in ENGINES:
         raise typer.BadParameter(f"{value!r} is not one of {', '.join(ENGINES)}")
@@ -76,9 +74,9 @@ def data_synth(
     val: int = typer.Option(1286, min=0, help="Number of validation scenarios."),
     seed: int = typer.Option(0, help="Seed; the same seed gives byte-identical stores."),
     engine: str = typer.Option(
-        "synthetic", "--engine", callback=_engine_choice,
-        help="synthetic: the embedded family simulator (single roads and junctions); sumo: urban street networks "
-             "simulated by Eclipse SUMO (needs pip install 'gradcurriculum[sumo]').",
+        DEFAULT_ENGINE, "--engine", callback=_engine_choice,
+        help="sumo: urban street networks simulated by Eclipse SUMO (libsumo), the default; synthetic: the "
+             "embedded family simulator (single roads and junctions, scripted scenario families).",
     ),
     net: Path = typer.Option(
         None, "--net", help="sumo: simulate on this SUMO .net.xml(.gz), e.g. a city converted from OpenStreetMap "
@@ -121,7 +119,7 @@ def data_synth(
             path = synthetic.synthesize_store(out, train, val, seed, mix_shares, workers, overwrite,
                                               progress=progress, backend=backend, address=address)
     except ImportError as e:
-        fail(f"{e}; the SUMO engine needs: pip install 'gradcurriculum[sumo]'"
+        fail(f"{e}; the SUMO engine needs libsumo: pip install libsumo==1.28.0 (a dependency of gradcurriculum)"
              if engine == "sumo" and "Ray" not in str(e) else str(e))
     except (ValueError, FileExistsError, FileNotFoundError, KeyError) as e:
         fail(str(e))

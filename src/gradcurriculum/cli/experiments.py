@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from gradcurriculum.cli._common import fail
+from gradcurriculum.sim import DEFAULT_ENGINE
 
 EXIT_RUNS_FAILED = 1  # the verb ran, but some runs (or the baselines) failed; 2 stays "bad input"
 PROGRESS = typer.Option(None, "--progress/--no-progress",
@@ -174,9 +175,9 @@ def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Directory for the data, the runs and the report."),
     workers: int = typer.Option(2, min=1, help="Processes for data generation and concurrent runs."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars on stderr."),
-    engine: str = typer.Option("synthetic", "--engine", help="synthetic (the family simulator) or sumo (city "
-                               "traffic from Eclipse SUMO, closed loop non-reactive only; needs pip install "
-                               "'gradcurriculum[sumo]')."),
+    engine: str = typer.Option(DEFAULT_ENGINE, "--engine", help="sumo (city traffic from Eclipse SUMO, the "
+                               "default; closed loop non-reactive only) or synthetic (the family simulator; closed "
+                               "loop non-reactive and reactive)."),
 ) -> None:
     """The main job: simulate the embedded dataset, run the demo grid, write the report (resumes if interrupted).
 

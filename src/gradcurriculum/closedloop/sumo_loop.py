@@ -58,7 +58,7 @@ from gradcurriculum.io import write_bytes_atomic
 from gradcurriculum.parallel import task_map
 from gradcurriculum.scenario.contract import FIELDS, MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, PEDESTRIAN, RED, UNKNOWN
 from gradcurriculum.scenario.features import WorldScene, extract_features, wrap_angle
-from gradcurriculum.sim.sumo.events import HardBraking
+from gradcurriculum.sim.sumo.events import ScriptedEvents
 from gradcurriculum.sim.sumo.networks import file_sha256
 
 SOURCE = "sumo"
@@ -339,7 +339,7 @@ def simulate_log(plan: dict, warmup_s: float, record_s: float, cache: str | Path
     path = None
     if cache is not None:
         key = json.dumps({"v": LOG_CACHE_VERSION, "sumo": sumo_version(), "warmup_s": float(warmup_s),
-                          "record_s": float(record_s), **{k: v for k, v in plan.items() if k != "net_path"}},
+                          "record_s": float(record_s), "plan": {k: v for k, v in plan.items() if k != "net_path"}},
                          sort_keys=True)
         path = Path(cache) / f"{hashlib.blake2b(key.encode(), digest_size=12).hexdigest()}.npz"
         if path.is_file():
@@ -626,7 +626,7 @@ class LiveSumo:
         self.tls_ids = tls
         self.step = 0
         self.perturbed = False
-        self.events = HardBraking(int(self.plan["sumo_seed"]))  # the log's scripted brakes, replayed
+        self.events = ScriptedEvents(int(self.plan["sumo_seed"]))  # the log's scripted events, replayed
 
     def close(self) -> None:
         if self.running:

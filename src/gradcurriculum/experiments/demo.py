@@ -2,8 +2,8 @@
 
     gradcurriculum demo --out demo
 
-    demo/data/      the embedded store (reused if it is already there with the same settings): the family
-                    simulator's by default, SUMO city traffic with ``--engine sumo``
+    demo/data/      the embedded store (reused if it is already there with the same settings): SUMO city
+                    traffic by default, the family simulator's with ``--engine synthetic``
     demo/runs/      the grid (DONE runs are skipped, others resume)
     demo/report/    report.md, report.html, tables/, figures/
 """
@@ -15,6 +15,7 @@ from pathlib import Path
 
 from gradcurriculum.experiments.grid import GridResult, load_grid_config, run_grid
 from gradcurriculum.experiments.report import build_report
+from gradcurriculum.sim import DEFAULT_ENGINE, ENGINES
 
 # Sized for a 2-core CPU: the whole grid (7 methods x 3 seeds, the tiny planner with the learning
 # recipe, 6 epochs) while the curricula still see the long-tailed, nuPlan-like default mix. More
@@ -31,10 +32,7 @@ DEMO_SUMO_WINDOWS_PER_SIM = 40
 DEMO_SUMO_OVERRIDES = ["closed_loop_agents=[nonreactive]"]
 
 
-ENGINES = ("synthetic", "sumo")
-
-
-def ensure_demo_data(root: Path, workers: int, progress: bool = True, engine: str = "synthetic") -> Path:
+def ensure_demo_data(root: Path, workers: int, progress: bool = True, engine: str = DEFAULT_ENGINE) -> Path:
     """The demo's store under ``root/data``, made by ``engine`` unless it is already there."""
     if engine not in ENGINES:
         raise ValueError(f"demo engine must be one of {ENGINES}, got {engine!r}")
@@ -60,7 +58,7 @@ def ensure_demo_data(root: Path, workers: int, progress: bool = True, engine: st
 
 
 def run_demo(out: str | Path = "demo", workers: int = 2, overrides: list[str] | None = None,
-             progress: bool = True, engine: str = "synthetic") -> tuple[GridResult, Path | None]:
+             progress: bool = True, engine: str = DEFAULT_ENGINE) -> tuple[GridResult, Path | None]:
     """Data, grid and report; the report path is None when no run finished (nothing to report).
 
     Failed runs do not stop the demo: they are in ``GridResult.failed`` (the CLI exits 1 on them).

@@ -14,5 +14,10 @@
 - ``world``: the batched 5 Hz simulation recorded at 10 Hz, and the WorldScene it yields;
 - ``families``: nuPlan-like scenario types and the default long-tailed mix.
 
-The dataset source built on it is ``gradcurriculum.sim.source``.
+The dataset source built on it is ``gradcurriculum.sim.source`` (engine ``synthetic``). The default engine
+is ``sumo`` (``gradcurriculum.sim.sumo``): city traffic from Eclipse SUMO, whose statistics match recorded
+urban driving (README, "realism"); the family simulator stays selectable.
 """
+
+ENGINES = ("sumo", "synthetic")  # what ``data synth --engine`` and ``demo --engine`` take
+DEFAULT_ENGINE = "sumo"

@@ -38,7 +38,7 @@ from gradcurriculum.sim.sumo.demand import (
     DemandSpec,
     write_demand,
 )
-from gradcurriculum.sim.sumo.events import HardBraking
+from gradcurriculum.sim.sumo.events import ScriptedEvents
 
 STEP_S = DT_S  # [s] SUMO step = recording step
 TRACK_LEAD_STEPS = 50  # FCD starts 5 s before the recording: the tracks bodies follow (_bodies_on_tracks)
@@ -141,7 +141,7 @@ def simulate(net_path: str | Path, road, demand: DemandSpec, warmup_s: float, re
         tls_ids = tuple(libsumo.trafficlight.getIDList())
         _desynchronise_lights(libsumo, tls_ids, np.random.default_rng(sumo_seed))
         tls_states: dict[int, tuple[str, ...]] = {}
-        events = HardBraking(sumo_seed)
+        events = ScriptedEvents(sumo_seed)
         try:
             for k in range(n_warm + n_rec):
                 libsumo.simulationStep()
