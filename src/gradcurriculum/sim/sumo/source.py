@@ -8,11 +8,11 @@ k = 0, 1, 2, ...: simulation k draws its network (one of the shipped networks, o
 ``net``), its demand (``sim.sumo.demand.draw_demand``) and SUMO's seed from
 ``SeedSequence([seed, split_code, k])``; with the shipped networks, consecutive simulations
 take consecutive networks of the catalogue from a start drawn per (seed, split), so the
-simulations of a split cover different networks. It simulates ``WARMUP_S`` seconds, then records as long
-as its cap needs (``record_seconds``: 30-60 s), and offers every admissible window (``sim.sumo.windows``):
-any car as ego, a present every ``PRESENT_EVERY_S``. It keeps ``KEEP_FRACTION`` of them, at most
-``windows_per_sim`` (default ``WINDOWS_PER_SIM``) and at most a tenth of the split (``split_cap``: even a small
-split spans ``MIN_SIMS_PER_SPLIT`` simulations, each of the ten shipped networks once), the first ones of a random
+simulations of a split cover different networks. It simulates ``WARMUP_S`` + ``RECORD_S`` seconds and
+offers every admissible window (``sim.sumo.windows``): any car as ego, a present every
+``PRESENT_EVERY_S``. It keeps ``KEEP_FRACTION`` of them, at most ``windows_per_sim`` (default
+``WINDOWS_PER_SIM``) and at most a tenth of the split (``split_cap``: even a small split spans
+``MIN_SIMS_PER_SPLIT`` simulations, each of the ten shipped networks once), the first ones of a random
 order drawn from the same seed; windows of one simulation share their ``group`` (they overlap in
 time), so a split by group never leaks. The split takes the windows of simulation 0, then 1, ...
 until ``num``, so the output does not depend on the worker count: the same arguments give the
@@ -33,7 +33,6 @@ with an error that says what was found.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -43,19 +42,16 @@ import numpy as np
 from tqdm import tqdm
 
 from gradcurriculum.parallel import ray_session, task_map
-from gradcurriculum.scenario.contract import FIELDS, NUM_FUTURE, NUM_PAST, SPLITS
+from gradcurriculum.scenario.contract import FIELDS, SPLITS
 from gradcurriculum.scenario.features import extract_features
 
 SOURCE = "sumo"
 WARMUP_S = 10.0  # [s] simulated before recording: the t = 0 population settles into traffic
-RECORD_S = 60.0  # [s] the longest recording; windows are 10 s, so presents span [2, 52] s of it
-# A simulation records only as long as its cap needs (``record_seconds``): YIELD_MARGIN x the presents its
-# estimated yield needs, at least MIN_RECORD_S. Its demand is drawn for RECORD_S whatever it records, so a
-# short recording is a prefix of the long one. (The demo's 40 windows per simulation need 30 s, not 60.)
-# Measured on 500 + 100 windows (20 simulations, seed 0): 20 s gave cut-ins in 1.5 % of the windows, 30 s in
-# 3.7 % (traffic needs time to mix into the lane-by-lane situations a cut-in starts from); 30 s cost 2.5 s more.
-MIN_RECORD_S = 30.0  # [s] twenty presents
-YIELD_MARGIN = 1.5
+RECORD_S = 60.0  # [s] recorded; windows are 10 s, so presents span [2, 52] s of it
+# (Recording only as long as a simulation's cap needs was tried: 30 s for the demo's 40 windows per simulation
+# cut generation by a third, but its windows lie in the first half minute of traffic, which the planner learns
+# less well: planADE 4.12 m (0.65 x constant velocity) against 3.69 (0.54 x) from 60 s recordings; demo
+# recipe, seed 3407, 800 + 200 windows.)
 PRESENT_EVERY_S = 1.0  # [s] between the presents a window may have (traffic lights are polled there)
 KEEP_FRACTION = 0.3  # of a simulation's admissible windows, this share is kept (a car's windows overlap)
 WINDOWS_PER_SIM = 2000  # ... but at most this many
@@ -66,7 +62,7 @@ MIN_SIMS_PER_SPLIT = 10
 MIX_OVERSAMPLE = 4  # with a mix, featurise and tag up to this many times the kept count to find the types
 MAX_SIMS_PER_1000 = 20  # give up (types too rare) after this many simulations per 1000 windows asked for
 LIMIT_SLACK = 1.15  # a round's last simulation may give 15 % more than the estimate says is still needed
-CANDIDATES_PER_VEHICLE_PRESENT = 0.98  # admissible windows per t = 0 vehicle and present (measured 45-55 over 51)
+CANDIDATES_PER_VEHICLE = 50.0  # admissible windows per t = 0 vehicle, for planning (measured 45-55)
 
 
 def _split_code(split: str) -> int:
@@ -87,7 +83,6 @@ class SimPlan:
     net_sha256: str
     demand: dict
     sumo_seed: int
-    record_s: float = RECORD_S  # [s] recorded after the warm-up (``record_seconds``)
 
     @property
     def group(self) -> str:
@@ -168,7 +163,7 @@ def simulate_windows(task: tuple[SimPlan, dict | None, int]) -> tuple[dict[str, 
     plan, mix, cap = task
     road = load_network(plan.net_path)
     every = int(round(PRESENT_EVERY_S / STEP_S))
-    rec = simulate(plan.net_path, road, DemandSpec(**plan.demand), WARMUP_S, plan.record_s, tls_every=every,
+    rec = simulate(plan.net_path, road, DemandSpec(**plan.demand), WARMUP_S, RECORD_S, tls_every=every,
                    sumo_seed=plan.sumo_seed)
     cand = window_candidates(rec, every, road)
     rng = np.random.default_rng(np.random.SeedSequence([plan.seed, _split_code(plan.split), plan.index, 1]))
@@ -255,7 +250,6 @@ def generate_splits(requests: list[tuple[str, int]], seed: int, net: str | Path 
                     expected = 0.0
                     while sp.made + expected < sp.num and sp.index < sp.max_sims:
                         plan = sim_plan(seed, sp.name, sp.index, net)
-                        plan = dataclasses.replace(plan, record_s=record_seconds(plan, sp.cap))
                         # The last simulations of a round need not give their whole cap: featurising windows
                         # past the split's end is wasted (a shortfall from an optimistic estimate adds a round).
                         limit = min(sp.cap, int(np.ceil(LIMIT_SLACK * (sp.num - sp.made - expected))))
@@ -295,38 +289,14 @@ def split_cap(num: int, windows_per_sim: int = WINDOWS_PER_SIM) -> int:
     return max(1, min(windows_per_sim, -(-num // MIN_SIMS_PER_SPLIT)))
 
 
-def _vehicles(plan: SimPlan) -> float:
-    """Vehicles on the network at t = 0: its lane length x the demand's density."""
+def expected_yield(plan: SimPlan, cap: int) -> float:
+    """Windows simulation ``plan`` should give, from its network's size and demand (for planning only)."""
     from gradcurriculum.sim.sumo.demand import road_extent
     from gradcurriculum.sim.sumo.networks import load_network
 
-    return float(plan.demand["vehicles_per_lane_km"] * road_extent(load_network(plan.net_path))[0])
-
-
-def _presents(record_s: float) -> int:
-    """Presents a recording of ``record_s`` seconds offers (every PRESENT_EVERY_S, 2 s past, 8 s future)."""
-    from gradcurriculum.sim.sumo.simulate import STEP_S
-
-    frames, every = int(round(record_s / STEP_S)), int(round(PRESENT_EVERY_S / STEP_S))
-    first = -(-(NUM_PAST - 1) // every) * every  # the first multiple of `every` with a whole past
-    return max(0, (frames - NUM_FUTURE - 1 - first) // every + 1)
-
-
-def record_seconds(plan: SimPlan, cap: int) -> float:
-    """[s] How long simulation ``plan`` records: YIELD_MARGIN x the presents its estimated yield needs for
-    ``cap`` windows, within [MIN_RECORD_S, RECORD_S], in whole presents."""
-    per_present = KEEP_FRACTION * CANDIDATES_PER_VEHICLE_PRESENT * max(_vehicles(plan), 1.0)
-    need = YIELD_MARGIN * cap / per_present
-    record_s = MIN_RECORD_S
-    while record_s < RECORD_S and _presents(record_s) < need:
-        record_s += PRESENT_EVERY_S
-    return float(min(record_s, RECORD_S))
-
-
-def expected_yield(plan: SimPlan, cap: int) -> float:
-    """Windows simulation ``plan`` should give, from its network's size, demand and recording (for planning)."""
-    candidates = CANDIDATES_PER_VEHICLE_PRESENT * _vehicles(plan) * _presents(plan.record_s)
-    return float(min(cap, KEEP_FRACTION * candidates))
+    lane_km = road_extent(load_network(plan.net_path))[0]
+    vehicles = plan.demand["vehicles_per_lane_km"] * lane_km
+    return float(min(cap, KEEP_FRACTION * CANDIDATES_PER_VEHICLE * vehicles))
 
 
 def normalise_mix(mix: dict[str, float]) -> dict[str, float]:
@@ -369,7 +339,7 @@ def synthesize_store(out: str | Path, train: int, val: int, seed: int = 0, net: 
     total = max(sum(counts.values()), 1)
     made = {"source": SOURCE, "seed": int(seed), "train": int(train), "val": int(val), "net": None if net is None
             else str(net), "mix": mix, "achieved_mix": {k: v / total for k, v in sorted(counts.items())},
-            "sumo_version": sumo_version(), "warmup_s": WARMUP_S, "max_record_s": RECORD_S,
+            "sumo_version": sumo_version(), "warmup_s": WARMUP_S, "record_s": RECORD_S,
             "present_every_s": PRESENT_EVERY_S, "keep_fraction": KEEP_FRACTION, "windows_per_sim": int(windows_per_sim),
             "simulations": [vars(p) | {"group": p.group} for p in plans]}
     return writer.close(extra_schema={"sumo": made})
