@@ -31,6 +31,7 @@ whichever is first (``ClosedLoopRollout.t``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -391,13 +392,15 @@ class ClosedLoopWorld:
 
 
 def run_closed_loop(scenarios: list[ClosedLoopScenario], planner: Planner, agents: str = "nonreactive",
-                    horizon_s: float = 15.0, replan_every: int = 1) -> list[ClosedLoopRollout]:
+                    horizon_s: float = 15.0, replan_every: int = 1,
+                    log_cache: str | Path | None = None) -> list[ClosedLoopRollout]:
     """Closed-loop rollouts of ``scenarios`` (simulated together, planned as one batch per step).
 
-    SUMO windows (``sumo_loop.SumoScenario``, from a SUMO store) go to ``sumo_loop.run_sumo_closed_loop``.
+    SUMO windows (``sumo_loop.SumoScenario``, from a SUMO store) go to ``sumo_loop.run_sumo_closed_loop``,
+    with ``log_cache`` (a folder of re-simulated logs, ``sumo_loop.simulate_log``).
     """
     from gradcurriculum.closedloop.sumo_loop import SumoScenario, run_sumo_closed_loop
 
     if scenarios and all(isinstance(sc, SumoScenario) for sc in scenarios):
-        return run_sumo_closed_loop(scenarios, planner, agents, horizon_s, replan_every)
+        return run_sumo_closed_loop(scenarios, planner, agents, horizon_s, replan_every, log_cache)
     return ClosedLoopWorld(scenarios, agents, horizon_s).run(planner, replan_every)

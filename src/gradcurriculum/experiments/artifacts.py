@@ -179,11 +179,13 @@ def _draw_pick(pick: dict, job: dict) -> list[dict]:
     from gradcurriculum.closedloop.planners import resolve_planner
     from gradcurriculum.closedloop.scenarios import scenarios_from_store
     from gradcurriculum.closedloop.simulation import run_closed_loop
+    from gradcurriculum.experiments.grid.runs import closed_loop_log_dir
 
     settings = job["settings"]
     scenarios = scenarios_from_store(job["data"], "val", settings["limit"] or None)
     rollouts = run_closed_loop(scenarios, resolve_planner(Path(job["grid"]) / pick["checkpoint"]), settings["agents"],
-                               settings["horizon_s"], settings["replan_every"])
+                               settings["horizon_s"], settings["replan_every"],
+                               log_cache=closed_loop_log_dir(job["grid"]))  # the logs the runs were scored on
     scores = [scenario_metrics(r)["score"] for r in rollouts]
     gifs = []
     for i, which in ((int(np.argmax(scores)), "best"), (int(np.argmin(scores)), "worst")):

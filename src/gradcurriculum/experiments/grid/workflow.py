@@ -16,7 +16,7 @@ from gradcurriculum.experiments.grid.baselines import baselines_or_failure
 from gradcurriculum.experiments.grid.config import KNOWN_ANSWER, GridConfig, GridError, GridRunError
 from gradcurriculum.experiments.grid.launch import launch, parallelism
 from gradcurriculum.experiments.grid.results import collect, write_table
-from gradcurriculum.experiments.grid.runs import RunOutcome, _spec, execute_run
+from gradcurriculum.experiments.grid.runs import RunOutcome, _spec
 from gradcurriculum.experiments.grid.scoring import (
     compute_scores,
     needed_scores,
@@ -108,24 +108,19 @@ def run_grid(cfg: GridConfig) -> GridResult:
     need = scores_to_compute(cfg.methods)
 
     # 1. The reference model and the reference planners (once per store), side by side where two cores are
-    # free (each trains or evaluates on threads_per_run of them), then the runs that read no scores (uniform
-    # of the other seeds) on whichever core frees first; 2. meanwhile here, the scores every curriculum reads.
+    # free (each on threads_per_run of them); 2. the scores every curriculum reads. (Training the runs that read
+    # no scores alongside the scores was tried: the scores then shared both cores and took 200 s, not 23.)
     if cfg.backend == "local" and parallelism(cfg) >= 2 and needs_reference_run(cfg, need):
-        early = [_spec(cfg, m, s, {}) for s in cfg.seeds[1:] for m in cfg.methods if not needed_scores([m])]
-        items = [("reference", cfg, need), ("baselines", cfg, need), *(("run", spec, None) for spec in early)]
-        with task_map("local", 2, start="spawn", in_flight=len(items)) as imap:
-            results = imap(_first_stage, items)
-            reference = next(results)
-            if isinstance(reference, GridRunError):
-                raise reference
-            ckpt, outcomes = reference
-            score_files = compute_scores(cfg, need, ckpt)
-            baselines, baselines_error = next(results)
-            outcomes = outcomes + list(results)
+        with task_map("local", 2, start="spawn", in_flight=1) as imap:
+            reference, (baselines, baselines_error) = imap(_first_stage, [("reference", cfg, need),
+                                                                          ("baselines", cfg, need)])
+        if isinstance(reference, GridRunError):
+            raise reference
+        ckpt, outcomes = reference
     else:
         ckpt, outcomes = reference_checkpoint(cfg, need)
         baselines, baselines_error = baselines_or_failure(cfg)
-        score_files = compute_scores(cfg, need, ckpt)
+    score_files = compute_scores(cfg, need, ckpt)
 
     # 3. Every other run, through the launcher; DONE runs return at once, others resume.
     done_already = {(o.method, o.seed) for o in outcomes}
@@ -143,12 +138,9 @@ def run_grid(cfg: GridConfig) -> GridResult:
     return GridResult(Path(cfg.out), outcomes, results, curves, time.time() - t0, baselines, baselines_error)
 
 
-def _first_stage(item: tuple):
-    """The reference run, the baselines (one core: the other one trains) or a run that reads no scores, as a
-    task of ``run_grid``'s first map."""
+def _first_stage(item: tuple[str, GridConfig, set[str]]):
+    """The reference run or the baselines (one core: the other one trains), as a task of ``run_grid``'s map."""
     stage, cfg, need = item
-    if stage == "run":
-        return execute_run(cfg)  # here cfg is the run's RunSpec
     if stage == "baselines":
         return baselines_or_failure(cfg, workers=1)
     try:
