@@ -98,7 +98,7 @@ def data_synth(
     overwrite: bool = OVERWRITE,
     progress: bool = PROGRESS,
 ) -> None:
-    """Simulate scenarios (the embedded simulator or SUMO) and write them to a store."""
+    """Simulate scenarios (SUMO city traffic by default, or the family simulator) and write them to a store."""
     try:
         if engine == "sumo":
             from gradcurriculum.sim.families import parse_shares
