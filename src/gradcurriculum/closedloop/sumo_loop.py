@@ -17,7 +17,7 @@ state), so the loop re-runs it:
   folder keeps the re-simulated logs, so the grid re-runs each simulation once for all its runs.
 - *reactive*: SUMO drives everyone else and reacts to the ego. libsumo allows ONE simulation per process, so
   the windows of one simulation are run one after the other in one process (a ``task_map`` task per
-  simulation, ``run_group``), in present order: the simulation is started with the stored run's exact
+  simulation, ``run_reactive``), in present order: the simulation is started with the stored run's exact
   inputs and stepped to the window's present; after a window has perturbed it, it is re-run from the start
   (``simulation.saveState`` / ``loadState`` restored the state, but libsumo 1.28 then segfaulted on the next
   ``moveToXY``, so re-running it is). Each 0.1 s step puts the ego where the tracker drove it
@@ -48,6 +48,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import shapely
 
 from gradcurriculum.closedloop import controller
@@ -153,11 +154,7 @@ def _spread(rows: np.ndarray, sim: np.ndarray, limit: int) -> np.ndarray:
     """The first ``limit`` of ``rows`` ordered by (rank within their simulation, first appearance of the
     simulation), back in store order."""
     _, first, inverse = np.unique(sim, return_index=True, return_inverse=True)
-    rank = np.zeros(len(rows), dtype=np.int64)
-    seen: dict = {}
-    for i, g in enumerate(inverse):
-        rank[i] = seen.get(g, 0)
-        seen[g] = rank[i] + 1
+    rank = pd.Series(inverse).groupby(inverse).cumcount().to_numpy()  # (R,) 0, 1, ... within each simulation
     order = np.lexsort((first[inverse], rank))
     return np.sort(rows[order[:limit]])
 
@@ -782,14 +779,11 @@ def run_nonreactive(scenarios: list[SumoScenario], planner: Planner, horizon_s: 
     return out
 
 
-def run_group(scenarios: list[SumoScenario], planner: Planner, agents: str = "nonreactive",
-              horizon_s: float = 15.0, replan_every: int = 1, batch_size: int = 16,
-              log_cache: str | Path | None = None) -> list[SumoRollout]:
-    """Rollouts of windows of ONE simulation, in order (one log re-simulation; reactive: one live SUMO)."""
+def run_reactive(scenarios: list[SumoScenario], planner: Planner, horizon_s: float = 15.0, replan_every: int = 1,
+                 log_cache: str | Path | None = None) -> list[SumoRollout]:
+    """Reactive rollouts of windows of ONE simulation, in order (one log, one live SUMO, batch-1 planner calls)."""
     if len({sc.group for sc in scenarios}) != 1:
-        raise ValueError("run_group takes the windows of one simulation")
-    if agents == "nonreactive":
-        return run_nonreactive(scenarios, planner, horizon_s, replan_every, batch_size, log_cache=log_cache)
+        raise ValueError("run_reactive takes the windows of one simulation")
     sc0 = scenarios[0]
     record_s = log_seconds(scenarios, horizon_s)
     logs = _logs(scenarios, {sc0.group: record_s}, log_cache)
@@ -804,7 +798,7 @@ def run_group(scenarios: list[SumoScenario], planner: Planner, agents: str = "no
                 p = _frame_of(rec, sc.time_s)
                 # FCD time t holds the state after round(t / DT) + 1 steps (measured: libsumo 1.28).
                 live.goto_present(rec, p, int(round(sc.time_s / DT)) + 1)
-                out[k] = SumoWorld([sc], logs, agents, horizon_s, live=live).run(planner, replan_every)[0]
+                out[k] = SumoWorld([sc], logs, "reactive", horizon_s, live=live).run(planner, replan_every)[0]
         finally:
             live.close()
     return out
@@ -817,9 +811,11 @@ def run_sumo_closed_loop(scenarios: list[SumoScenario], planner: Planner, agents
     simulation; non-reactive: all windows batched, whatever simulations they come from)."""
     if agents == "nonreactive":
         return run_nonreactive(scenarios, planner, horizon_s, replan_every, log_cache=log_cache)
+    if agents != "reactive":
+        raise ValueError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
     out: list = [None] * len(scenarios)
     for ks in _groups(scenarios).values():
-        rollouts = run_group([scenarios[k] for k in ks], planner, agents, horizon_s, replan_every, log_cache=log_cache)
+        rollouts = run_reactive([scenarios[k] for k in ks], planner, horizon_s, replan_every, log_cache)
         for k, ro in zip(ks, rollouts):
             out[k] = ro
     return out
@@ -840,8 +836,7 @@ def _task(scenarios: list[SumoScenario], job: dict) -> list[dict]:
         rollouts = run_nonreactive(scenarios, planner, job["horizon_s"], job["replan_every"], job["batch_size"],
                                    job["record_s"], job["log_cache"])
     else:
-        rollouts = run_group(scenarios, planner, job["agents"], job["horizon_s"], job["replan_every"],
-                             job["batch_size"], job["log_cache"])
+        rollouts = run_reactive(scenarios, planner, job["horizon_s"], job["replan_every"], job["log_cache"])
     return [scenario_metrics(r) for r in rollouts]
 
 

@@ -21,10 +21,10 @@ through libsumo, so one engine gives them:
   at zero speed.
 
 Measured on 500 + 100 default windows (seed 0, 20 simulations; ``scenario.tags``, a window may carry
-several tags): a lead braking hard in 1.5-2.2 % of them (0.2 % with the earlier 0.01 per second and no
-follower condition), a cut-in in 3.0-3.7 % (1.0 % with 0.02 per second and gaps up to 15 m); the ranges
-are between runs of slightly different settings, binomial noise on 600 windows is about +-0.7 %. The
-family simulator's were 3.0 % and 4.9 %. All seven realism goals still pass (README, "realism").
+several tags; ``benchmarks/bench_tags.py``): a lead braking hard in 1.5 % of them (0.2 % with the earlier
+0.01 per second and no follower condition), a cut-in in 2.8 % (1.0 % with 0.02 per second and gaps up to
+15 m); binomial noise on 600 windows is about +-0.6 %. The family simulator's were 3.2 % and 5.3 %.
+All seven realism goals still pass (README, "realism").
 
 Every draw hashes (seed, step, vehicle id) instead of consuming a generator, so a run that
 reaches the same state makes the same choices whatever else it asks SUMO: the closed loop
