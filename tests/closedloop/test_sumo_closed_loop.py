@@ -24,8 +24,8 @@ from gradcurriculum.closedloop import (  # noqa: E402
     sumo_loop,  # noqa: E402
 )
 from gradcurriculum.closedloop.metrics import boxes_overlap, ego_box, scenario_metrics  # noqa: E402
+from gradcurriculum.scenario.contract import EGO_LENGTH, EGO_WIDTH  # noqa: E402
 from gradcurriculum.scenario.store import ScenarioStore  # noqa: E402
-from gradcurriculum.sim.expert import EGO_LENGTH, EGO_WIDTH  # noqa: E402
 
 NET = Path(__file__).resolve().parents[1] / "data" / "sumo" / "user_city.net.xml"
 HORIZON_S = 6.0
@@ -174,7 +174,7 @@ def test_evaluate_closed_loop_on_a_sumo_store_and_refusal_of_other_sources(sumo_
 def test_sumo_rollout_uses_its_own_car_and_draws_a_gif(scenarios, tmp_path):
     from gradcurriculum.closedloop import animate_rollout
     from gradcurriculum.closedloop.metrics import ego_size
-    from gradcurriculum.sim.expert import EGO_LENGTH
+    from gradcurriculum.scenario.contract import EGO_LENGTH
 
     ro = run_closed_loop(scenarios[:1], ExpertReplayPlanner(), "nonreactive", horizon_s=2.0)[0]
     length, width, rear = ego_size(ro)

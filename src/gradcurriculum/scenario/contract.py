@@ -25,6 +25,10 @@ NUM_LANES, LANE_POINTS = 40, 50
 NUM_CROSSWALKS, CROSSWALK_POINTS = 5, 30
 NUM_ROUTE_LANES, ROUTE_LANE_POINTS = 10, 50
 MAP_RADIUS_M = 60.0  # [m] map elements within this distance of the ego are candidates
+# nuPlan's ego (Chrysler Pacifica): length, width [m] and rear axle -> box centre [m]; the closed loop's ego box
+# where a rollout does not carry its own car's size.
+EGO_LENGTH, EGO_WIDTH, EGO_REAR_TO_CENTER = 5.176, 2.297, 1.461
+EGO_FRONT = EGO_REAR_TO_CENTER + EGO_LENGTH / 2  # [m] rear axle -> front bumper
 
 EGO_PAST_CHANNELS = ("x", "y", "heading", "vx", "vy", "ax", "ay")
 NEIGHBOR_PAST_CHANNELS = (

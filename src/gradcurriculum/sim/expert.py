@@ -16,12 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gradcurriculum.scenario.contract import VEHICLE
+from gradcurriculum.scenario.contract import EGO_FRONT, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH, VEHICLE  # noqa: F401
 from gradcurriculum.sim.agents import AgentParams
-
-# nuPlan's ego (Chrysler Pacifica): length, width [m] and rear axle -> box centre [m].
-EGO_LENGTH, EGO_WIDTH, EGO_REAR_TO_CENTER = 5.176, 2.297, 1.461
-EGO_FRONT = EGO_REAR_TO_CENTER + EGO_LENGTH / 2  # [m] rear axle -> front bumper
 
 
 def expert(route: int, s: float, v: float, speed_limit: float, rng: np.random.Generator,

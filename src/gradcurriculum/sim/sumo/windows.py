@@ -24,9 +24,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from gradcurriculum.scenario.contract import MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, UNKNOWN
+from gradcurriculum.scenario.contract import EGO_LENGTH, EGO_REAR_TO_CENTER, MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, UNKNOWN
 from gradcurriculum.scenario.features import WorldScene
-from gradcurriculum.sim.expert import EGO_LENGTH, EGO_REAR_TO_CENTER
 from gradcurriculum.sim.sumo.simulate import STEP_S, Recording
 
 REAR_AXLE_FRACTION = EGO_REAR_TO_CENTER / EGO_LENGTH  # box centre -> rear axle, as a share of the length
