@@ -1,6 +1,6 @@
 """Realism benchmark: how close a store's traffic is to recorded traffic (issue 15, item 5).
 
-    python benchmarks/bench_realism.py --store /tmp/real_syn [--store DIR2 ...] \
+    python benchmarks/bench_realism.py --store data/sumo [--store DIR2 ...] \
         [--scenarionet DIR] [--stride 0.5] [--json OUT]
 
 For each store and for recorded scenes (a ScenarioNet directory, by default the two nuScenes
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
         description="Realism statistics of scenario stores against recorded scenes (p10 / median / p90) "
                     "and issue 15's realism goals.",
         epilog="Statistics and their exact definitions: src/gradcurriculum/scenario/realism.py. "
-               "Example: python benchmarks/bench_realism.py --store data/synth --json realism.json")
+               "Example: python benchmarks/bench_realism.py --store data/sumo --json realism.json")
     ap.add_argument("--store", type=Path, action="append", default=[],
                     help="a scenario store directory (repeat for several); all its rows are measured")
     ap.add_argument("--scenarionet", type=Path, default=None,

@@ -1,8 +1,8 @@
-"""SUMO store generation as a whole process: ``gradcurriculum data synth --engine sumo`` end to end.
+"""SUMO store generation as a whole process: ``gradcurriculum data synth`` end to end.
 
     python benchmarks/bench_sumo_generation.py [--train 5148 --val 1286] [--workers 1 2] [--repeat 3]
 
-Each run is a fresh ``gradcurriculum data synth --engine sumo --train N --val M --workers W`` in a
+Each run is a fresh ``gradcurriculum data synth --train N --val M --workers W`` in a
 subprocess, timed from the fork to its exit, so Python and torch start-up, reading the networks,
 every simulation, the windows' features and tags, and writing the store all count. Issue 15's goal:
 >= 300 windows/s with 2 workers on ``--train 5148 --val 1286``. The machine is shared and single runs
@@ -31,7 +31,7 @@ GOAL_WINDOWS_PER_S = 300.0
 
 
 def run(train: int, val: int, workers: int, seed: int, out: Path) -> dict:
-    cmd = [sys.executable, "-m", "gradcurriculum.cli", "data", "synth", "--engine", "sumo", "--out", str(out),
+    cmd = [sys.executable, "-m", "gradcurriculum.cli", "data", "synth", "--out", str(out),
            "--train", str(train), "--val", str(val), "--seed", str(seed), "--workers", str(workers),
            "--overwrite", "--no-progress"]
     t0 = time.perf_counter()
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
-    print(f"data synth --engine sumo --train {args.train} --val {args.val} (whole process), {os.cpu_count()} CPUs "
+    print(f"data synth --train {args.train} --val {args.val} (whole process), {os.cpu_count()} CPUs "
           f"({platform.processor() or platform.machine()}), load average before {load[0]:.2f}")
     print(f"{'workers':>7} | {'median win/s':>12} | {'best win/s':>10} | {'wall s per run':>28} | simulations")
     for row in rows:

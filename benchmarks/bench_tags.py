@@ -1,15 +1,17 @@
 """Tag-mix benchmark: which rule-based scenario types a store's windows show (issue 15, "Scenario types").
 
-    python benchmarks/bench_tags.py --store /tmp/tags_syn [--store DIR2 ...] [--crosstab] [--json OUT]
+    python benchmarks/bench_tags.py --store data/sumo [--store DIR2 ...] [--crosstab] [--json OUT]
 
 For each store it tags every row with ``gradcurriculum.scenario.tags`` (rules read only from
-the stored ego-frame arrays, so recorded imports and simulated stores are tagged alike) and
+the stored ego-frame arrays, so recorded imports and SUMO stores are tagged alike) and
 prints one markdown table: per tag, the count and share of windows whose primary type it is
 (the first true tag in priority order; the shares sum to 100 %), then the count and share of
 windows that meet the rule at all (multi-label; these sum to more than 100 %). ``--crosstab``
-adds, per store, the manifest's own scenario_type (a source's label, e.g. a synthetic
-family) against the primary type: where a source's intent and the window's behaviour
-disagree. ``--json`` writes every count (and the tagging speed) atomically.
+adds, per store, the manifest's own scenario_type against the primary type: for an import the
+source's label (nuPlan's scenario type, ScenarioNet's, or "unknown"), where a source's intent and
+the window's behaviour disagree; a SUMO store's scenario_type is the primary type tagged when it was
+made, so there the two differ only where the rules changed since. ``--json`` writes every count
+(and the tagging speed) atomically.
 """
 
 from __future__ import annotations
@@ -72,7 +74,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(
         description="Rule-based scenario-type mix of scenario stores: primary type and multi-label counts.",
         epilog="Rules and thresholds: src/gradcurriculum/scenario/tags.py. "
-               "Example: python benchmarks/bench_tags.py --store data/synth --crosstab")
+               "Example: python benchmarks/bench_tags.py --store data/sumo --crosstab")
     ap.add_argument("--store", type=Path, action="append", default=[],
                     help="a scenario store directory (repeat for several); all its rows are tagged")
     ap.add_argument("--crosstab", action="store_true",

@@ -10,7 +10,10 @@ Everything runs in eval mode under ``forward_ad_safe()`` (oneDNN off), as scorin
 engines' scores are compared with the loop's (max relative error). Goals: jvp >= 5x the loop
 (aim 8x); jvp <= 1.5x the forward+backward; metadata >= 10,000 scenarios/s. The column
 ``speedup_ceiling_loop_over_forward`` is the loop's time over one batched forward pass: no exact
-engine can beat the loop by more, since each runs at least that forward pass. Prints a table,
+engine can beat the loop by more, since each runs at least that forward pass. Metadata throughput is
+``interaction_features`` on a store of SUMO windows (``sim.sumo.source.synthesize_store``, 4096
+training windows, 512 with ``--quick``, seed 0, the shipped networks, 2 workers; simulating it is not
+timed). Prints a table,
 writes benchmarks/results/valuation.json (with the machine's load average: the 2 cores are
 shared, so timings are noisy; each number is the best of ``--repeats``).
 """
@@ -33,7 +36,7 @@ from gradcurriculum.planner.model import build_model, forward_ad_safe
 from gradcurriculum.planner.testing import random_sample
 from gradcurriculum.scenario.batch import ScenarioBatch
 from gradcurriculum.scenario.store import ScenarioStore, write_store
-from gradcurriculum.sim.source import synthesize_store
+from gradcurriculum.sim.sumo.source import synthesize_store
 from gradcurriculum.valuation.engines import get_engine, mean_gradient
 from gradcurriculum.valuation.metadata import interaction_features
 from gradcurriculum.valuation.tracin import batches, planner_objective
@@ -113,9 +116,10 @@ def bench_preset(preset: str, store: ScenarioStore, n: int, batch_size: int, rep
 
 
 def bench_metadata(root: Path, n: int, repeats: int) -> dict:
-    """``interaction_features`` end to end on a store of ``n`` simulated scenarios (default mix)."""
+    """``interaction_features`` end to end on a store of ``n`` SUMO windows (the shipped networks, seed 0)."""
     store = ScenarioStore(synthesize_store(root, train=n, val=0, seed=0, workers=2, progress=False))
-    out = {"scenarios": n, "mean_valid_agents": float(np.asarray(store.arrays["neighbors_valid"]).sum(1).mean())}
+    out = {"scenarios": n, "source": "sumo",
+           "mean_valid_agents": float(np.asarray(store.arrays["neighbors_valid"]).sum(1).mean())}
     interaction_features(store, progress=False)  # page cache and allocator warm-up
     for threads in (1, 2):
         t, _ = best_of(lambda w=threads: interaction_features(store, threads=w, progress=False), repeats)
@@ -158,7 +162,7 @@ def main() -> None:
         print(" | ".join(f"{r.get(c):.3g}" if isinstance(r.get(c), float) else str(r.get(c)) for c in cols))
     m = result["metadata"]
     print(f"\nmetadata: {m['threads_1_scn_per_s']:.0f} scenarios/s on 1 thread, {m['threads_2_scn_per_s']:.0f} on 2 "
-          f"({m['scenarios']} simulated scenarios, {m['mean_valid_agents']:.1f} valid agents each; goal >= 10,000/s); "
+          f"({m['scenarios']} SUMO windows, {m['mean_valid_agents']:.1f} valid agents each; goal >= 10,000/s); "
           f"load average {result['machine']['load_average_before']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -6,11 +6,14 @@
 1. The ``paper`` planner's training step (forward, per-scenario loss, backward, AdamW) on one random
    batch: the loss and the gradient norm on CUDA (fp32, then bf16 and fp16 autocast) against the
    CPU's fp32, and steps/s on each.
-2. ``score tracin --limit 256`` with every engine (jvp, vmap, loop) on a small synthetic store and a
-   ``tiny`` checkpoint trained for one epoch on the CPU: Spearman of the CUDA scores (fp32, bf16)
-   against the CPU's, and scenarios/s on each.
-3. A short closed loop (constant velocity and the checkpoint, 4 scenarios, 4 s): the per-scenario
-   metrics on CUDA against the CPU's.
+2. ``score tracin --limit 256`` with every engine (jvp, vmap, loop) on a small SUMO store (320 + 64
+   windows from ``sim.sumo.source.synthesize_store`` on the shipped networks, seed 0, ``--workers``
+   processes, up to 8: 20 simulations, 83 s with 2 on a shared 2-core machine) and a ``tiny`` checkpoint
+   trained for one epoch on the CPU: Spearman of the CUDA scores (fp32, bf16) against the CPU's, and
+   scenarios/s on each.
+3. A short non-reactive closed loop of the checkpoint (4 val windows, 4 s): the per-scenario metrics on
+   CUDA against the CPU's. A constant-velocity pass first re-simulates the windows' SUMO logs into a
+   cache, so both timed runs read the same logs and time the loop alone.
 
 Prints one table and writes benchmarks/results/gpu_check.json. Exit 1 when a comparison fails.
 """
@@ -19,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import tempfile
 import time
@@ -67,12 +71,18 @@ def train_step(device: torch.device, precision: str, batch_size: int, iters: int
     return {**first, "s_per_step": float(np.median(times)), "scenarios_per_s": batch_size / float(np.median(times))}
 
 
-def make_checkpoint(root: Path) -> tuple[Path, Path]:
+def make_store(root: Path, workers: int) -> Path:
+    """The SUMO store the checks read: 320 + 64 windows, seed 0, the shipped networks."""
+    from gradcurriculum.sim.sumo.source import synthesize_store
+
+    return Path(synthesize_store(root / "store", 320, 64, seed=0, workers=workers, progress=False))
+
+
+def make_checkpoint(root: Path, workers: int) -> tuple[Path, Path]:
     from gradcurriculum.config import load_config
-    from gradcurriculum.sim.source import synthesize_store
     from gradcurriculum.training import train
 
-    data = synthesize_store(root / "store", 320, 64, seed=0, workers=1, progress=False)
+    data = make_store(root, workers)
     cfg = load_config("paper", [f"data={data}", f"out={root / 'run'}", "preset=tiny", "epochs=1", "batch_size=16",
                                 "accumulate=1", "lr=1e-3", "accelerator=cpu", "progress_bar=false"])
     return Path(data), train(cfg).run_dir / "best.ckpt"
@@ -90,10 +100,12 @@ def tracin(data: Path, ckpt: Path, engine: str, device: torch.device, precision:
     return {"scores": table.frame["score"].to_numpy(), "scenarios_per_s": limit / wall}
 
 
-def closed_loop(data: Path, ckpt: Path, device: torch.device) -> np.ndarray:
+def closed_loop(data: Path, ckpt: Path | None, device: torch.device, log_cache: Path,
+                planner: str | None = None) -> np.ndarray:
     from gradcurriculum.closedloop import evaluate_closed_loop
 
-    res = evaluate_closed_loop(ckpt, data, limit=4, horizon_s=4.0, progress=False, device=device)
+    res = evaluate_closed_loop(ckpt, data, limit=4, horizon_s=4.0, progress=False, device=device, planner=planner,
+                               log_cache=log_cache)
     return res.rows.select_dtypes("number").to_numpy(dtype=np.float64)
 
 
@@ -103,6 +115,8 @@ def main() -> int:
     p.add_argument("--limit", type=int, default=256, help="Training scenarios TracIn scores.")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--iters", type=int, default=5)
+    p.add_argument("--workers", type=int, default=min(8, os.cpu_count() or 1),
+                   help="Processes that simulate the SUMO store (default: up to 8).")
     args = p.parse_args()
     device, cpu = resolve_device(args.device), torch.device("cpu")
     rows, ok = [], True
@@ -123,7 +137,7 @@ def main() -> int:
                      "agreement": f"loss rel {rel:.1e}, |grad| rel {rel_g:.1e} (tol {tol:g})"})
 
     with tempfile.TemporaryDirectory() as tmp:
-        data, ckpt = make_checkpoint(Path(tmp))
+        data, ckpt = make_checkpoint(Path(tmp), args.workers)
         for engine in ENGINES:
             base = tracin(data, ckpt, engine, cpu, "fp32", args.limit)
             rows.append({"check": f"tracin {engine}", "mode": "cpu fp32",
@@ -141,11 +155,13 @@ def main() -> int:
                 rows.append({"check": f"tracin {engine}", "mode": f"{device} {precision}",
                              "speed": f"{r['scenarios_per_s']:.1f} scen/s",
                              "agreement": f"Spearman {rho:.4f} (need >= {need})"})
+        logs = Path(tmp) / "logs"
+        closed_loop(data, None, cpu, logs, planner="constant-velocity")  # re-simulates the SUMO logs once
         t0 = time.perf_counter()
-        a = closed_loop(data, ckpt, cpu)
+        a = closed_loop(data, ckpt, cpu, logs)
         t_cpu = time.perf_counter() - t0
         t0 = time.perf_counter()
-        b = closed_loop(data, ckpt, device)
+        b = closed_loop(data, ckpt, device, logs)
         t_dev = time.perf_counter() - t0
         with np.errstate(invalid="ignore"):  # NaN metrics (a scenario without a lead) are NaN on both sides
             diff = float(np.nanmax(np.abs(a - b))) if a.size else 0.0

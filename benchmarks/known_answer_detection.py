@@ -2,11 +2,12 @@
 
     python benchmarks/known_answer_detection.py                      # demo store, 10 % swap-future, 1 thread
     python benchmarks/known_answer_detection.py --work /tmp/ka       # keep (and reuse) store, run and scores
-    python benchmarks/known_answer_detection.py --engine sumo --quick  # on SUMO city traffic (the SUMO demo's cut)
+    python benchmarks/known_answer_detection.py --quick              # fewer scores, no hypothesis measurements
 
-1. A demo-sized store (``synthesize_store(train=800, val=200, seed=0)``) and a copy whose
-   training ego futures are swapped among 10 % of the training scenarios
-   (``gradcurriculum.scenario.corrupt``, kind ``swap-future``).
+1. The demo's store: SUMO city traffic cut as ``gradcurriculum demo`` cuts it
+   (``sim.sumo.source.synthesize_store(train=800, val=200, seed=0,
+   windows_per_sim=DEMO_SUMO_WINDOWS_PER_SIM)``), and a copy whose training ego futures are swapped
+   among 10 % of the training scenarios (``gradcurriculum.scenario.corrupt``, kind ``swap-future``).
 2. One uniform run with the demo grid preset's training recipe (``GRID_PRESETS['demo']``).
 3. Scores under the *final* checkpoint with eta = 1 (the paper's reading): training loss,
    metadata, and TracIn ``dot`` / ``cosine`` / ``self`` on the ``total`` / ``planning`` /
@@ -25,8 +26,9 @@
    on the same checkpoint (its forward is the paper's, so no retraining): ``*-straight-through`` rows.
    Per-example gradients of the planning and prediction losses come from ``vmap(grad)``.
 
-Prints the detection table and the measurements; writes benchmarks/results/known_answer_detection.json
-and the detection table + ROC figure to benchmarks/results/known_answer_detection/.
+Prints the detection table and the measurements; writes benchmarks/results/known_answer_detection_sumo.json
+and the detection table + ROC figure to benchmarks/results/known_answer_detection_sumo/ (another ``--kind``:
+``known_answer_detection_KIND_sumo``; the suffix names the data's engine, as when there were two).
 """
 
 from __future__ import annotations
@@ -49,19 +51,14 @@ LOSSES = ("total", "planning", "prediction", "ego-prediction")
 # --- 1. data ---------------------------------------------------------------------------------
 
 
-def make_store(root: Path, train: int, val: int, seed: int, engine: str = "synthetic") -> Path:
-    """The clean store: the family simulator's, or SUMO's cut as ``demo --engine sumo`` cuts it."""
+def make_store(root: Path, train: int, val: int, seed: int) -> Path:
+    """The clean store: SUMO windows cut as ``gradcurriculum demo`` cuts them; reused if ``root`` exists."""
     if (root / "schema.json").is_file():
         return root
-    if engine == "sumo":
-        from gradcurriculum.experiments.demo import DEMO_SUMO_WINDOWS_PER_SIM
-        from gradcurriculum.sim.sumo.source import synthesize_store as sumo_store
+    from gradcurriculum.experiments.demo import DEMO_SUMO_WINDOWS_PER_SIM
+    from gradcurriculum.sim.sumo.source import synthesize_store
 
-        sumo_store(root, train, val, seed, workers=2, progress=False, windows_per_sim=DEMO_SUMO_WINDOWS_PER_SIM)
-    else:
-        from gradcurriculum.sim.source import synthesize_store
-
-        synthesize_store(root, train=train, val=val, seed=seed, progress=False)
+    synthesize_store(root, train, val, seed, workers=2, progress=False, windows_per_sim=DEMO_SUMO_WINDOWS_PER_SIM)
     return root
 
 
@@ -264,8 +261,6 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--batch-size", type=int, default=16, help="Scenarios per scoring pass.")
     ap.add_argument("--kind", default="swap-future", help="Corruption kind (data corrupt --kind).")
-    ap.add_argument("--engine", choices=("synthetic", "sumo"), default="sumo",
-                    help="Clean store: the family simulator, or SUMO cut as `demo --engine sumo` cuts it.")
     ap.add_argument("--quick", action="store_true",
                     help="Fewer scores (see all_scores) and no hypothesis measurements: for the other kinds.")
     args = ap.parse_args()
@@ -276,7 +271,7 @@ def main() -> None:
     from gradcurriculum.valuation.detect import corrupted_labels, score_detection
 
     t0 = time.perf_counter()
-    clean = make_store(work / "clean", args.train, args.val, args.seed, args.engine)
+    clean = make_store(work / "clean", args.train, args.val, args.seed)
     path, corruption = corrupt(clean, work / f"corrupt-{args.kind}", args.fraction, args.seed, args.kind)
     store = ScenarioStore(path)
     labels = corrupted_labels(store)
@@ -294,8 +289,7 @@ def main() -> None:
 
     first = list_epoch_checkpoints(ckpt.parent)[0][1]
     paths, times = all_scores(store, ckpt, work / f"scores-{args.kind}", args.batch_size, args.quick, first)
-    name = ("known_answer_detection" + ("" if args.kind == "swap-future" else f"_{args.kind}")
-            + ("" if args.engine == "synthetic" else f"_{args.engine}"))
+    name = "known_answer_detection" + ("" if args.kind == "swap-future" else f"_{args.kind}") + "_sumo"
     det = score_detection(store, paths, RESULTS / name)
     t_scores = time.perf_counter() - t0
     print(det["markdown"], flush=True)
@@ -314,7 +308,7 @@ def main() -> None:
     result = {
         "command": "python benchmarks/known_answer_detection.py "
                    f"--train {args.train} --val {args.val} --fraction {args.fraction} --seed {args.seed} "
-                   f"--run-seed {args.run_seed} --threads {args.threads} --kind {args.kind} --engine {args.engine}"
+                   f"--run-seed {args.run_seed} --threads {args.threads} --kind {args.kind}"
                    + (" --quick" if args.quick else ""),
         "machine": {"platform": platform.platform(), "threads": args.threads, "torch": torch.__version__},
         "store": {"corruption": corruption, "n_train": len(labels), "n_corrupted": int(labels.sum())},

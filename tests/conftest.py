@@ -1,8 +1,15 @@
 """Shared fixtures. Helpers that tests import directly live in ``scenes.py`` (tests/ is on sys.path)."""
 
+from pathlib import Path
+
 import pytest
 
 from scenes import make_items
+
+# A small street network shipped for the tests: SUMO stores on it are made in seconds.
+SUMO_NET = Path(__file__).resolve().parent / "data" / "sumo" / "user_city.net.xml"
+SUMO_RECORD_S = 20.0  # [s] recorded per simulation (default 60): presents in [2, 12] s, fast
+SUMO_MIN_SIMS = 4  # simulations per split at least (default 10): fewer simulations for a few dozen windows
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -23,6 +30,39 @@ def small_store(tmp_path):
 
     items = make_items(12, seed=1) + make_items(4, seed=2, split="val")
     return write_store(tmp_path / "store", items), items
+
+
+def make_sumo_store(out, train: int, val: int, seed: int = 0, net=SUMO_NET, workers: int = 1) -> Path:
+    """A SUMO store at ``out`` made in-process with short recordings (``SUMO_RECORD_S``) and at least
+    ``SUMO_MIN_SIMS`` simulations per split, on the tests' network unless ``net`` is given (None: the
+    shipped networks). The closed loop re-simulates it like any SUMO store: the schema records every input."""
+    from gradcurriculum.sim.sumo import source as sumo
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sumo, "RECORD_S", SUMO_RECORD_S)
+    mp.setattr(sumo, "MIN_SIMS_PER_SPLIT", SUMO_MIN_SIMS)
+    try:
+        return sumo.synthesize_store(out, train=train, val=val, seed=seed, net=net, workers=workers, progress=False)
+    finally:
+        mp.undo()
+
+
+@pytest.fixture
+def short_sumo(monkeypatch) -> Path:
+    """The settings of ``make_sumo_store`` for this test's in-process ``data synth`` (local workers; a Ray
+    worker imports the module afresh and would simulate ``RECORD_S`` seconds); the test network's path."""
+    from gradcurriculum.sim.sumo import source as sumo
+
+    monkeypatch.setattr(sumo, "RECORD_S", SUMO_RECORD_S)
+    monkeypatch.setattr(sumo, "MIN_SIMS_PER_SPLIT", SUMO_MIN_SIMS)
+    return SUMO_NET
+
+
+@pytest.fixture(scope="session")
+def sumo_store(tmp_path_factory) -> Path:
+    """One small SUMO store (40 train + 10 val windows on ``SUMO_NET``, seed 0) shared by the whole session.
+    READ-ONLY: a test that changes a store copies this one first (``shutil.copytree``)."""
+    return make_sumo_store(tmp_path_factory.mktemp("sumo_session") / "store", train=40, val=10, seed=0)
 
 
 def pytest_report_header(config):

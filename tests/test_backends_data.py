@@ -22,6 +22,7 @@ from typer.testing import CliRunner
 from gradcurriculum.cli import app
 
 runner = CliRunner()
+SUMO_NET = Path(__file__).resolve().parent / "data" / "sumo" / "user_city.net.xml"  # a small test network
 
 
 @pytest.fixture
@@ -61,28 +62,22 @@ def synth(out: Path, backend: str, *extra: str) -> None:
     assert r.exit_code == 0, r.output
 
 
-def test_synth_family_engine_is_byte_identical_on_ray(local_ray, tmp_path, backends_used):
-    spy, seen = backends_used
-    spy("gradcurriculum.sim.source")
-    # 150 train scenarios = 3 blocks of 64: several jobs in flight on both backends.
-    args = ("--engine", "synthetic", "--train", "150", "--val", "8", "--seed", "3")
-    synth(tmp_path / "local", "local", *args)
-    synth(tmp_path / "ray", "ray", *args)
-    assert seen == ["local", "local", "ray", "ray"], "one task map per split, on the backend asked for"
-    assert_same_store(tmp_path / "local", tmp_path / "ray")
-    schema = json.loads((tmp_path / "ray" / "schema.json").read_text())
-    assert schema["synthetic"]["train"] == 150 and schema["num_scenarios"] == 158
-
-
-def test_synth_sumo_engine_is_byte_identical_on_ray(local_ray, tmp_path, backends_used):
-    pytest.importorskip("libsumo", reason="the SUMO engine needs libsumo")
+def test_synth_is_byte_identical_on_ray(local_ray, tmp_path, backends_used):
     spy, seen = backends_used
     spy("gradcurriculum.sim.sumo.source")
-    args = ("--engine", "sumo", "--train", "30", "--val", "10", "--seed", "1")
+    # On the small test network at the default recording length (a Ray worker imports the module afresh,
+    # so RECORD_S cannot be patched here): 30 train windows at most 3 per simulation, 10 or more
+    # simulations in flight on both backends.
+    args = ("--train", "30", "--val", "10", "--seed", "1", "--net", str(SUMO_NET))
     synth(tmp_path / "local", "local", *args)
+    local_maps = list(seen)
     synth(tmp_path / "ray", "ray", *args)
-    assert set(seen) == {"local", "ray"} and seen[0] == "local" and seen[-1] == "ray"
+    assert local_maps and set(local_maps) == {"local"}, "every task map of the local run on the local pool"
+    assert set(seen[len(local_maps):]) == {"ray"}, "every task map of the Ray run on Ray"
     assert_same_store(tmp_path / "local", tmp_path / "ray")
+    schema = json.loads((tmp_path / "ray" / "schema.json").read_text())
+    assert schema["sumo"]["train"] == 30 and schema["num_scenarios"] == 40
+    assert len({s["group"] for s in schema["sumo"]["simulations"] if s["split"] == "train"}) >= 10
 
     # The SUMO closed loop (one task per simulation, live SUMO in the worker when reactive) on both backends.
     from gradcurriculum.closedloop import ConstantVelocityPlanner, evaluate_scenarios, scenarios_from_store
@@ -90,6 +85,7 @@ def test_synth_sumo_engine_is_byte_identical_on_ray(local_ray, tmp_path, backend
     seen.clear()
     spy("gradcurriculum.closedloop.sumo_loop")
     scen = scenarios_from_store(tmp_path / "ray", "val", limit=4)
+    assert len({sc.group for sc in scen}) > 1, "several simulations: several tasks"
     res = {b: evaluate_scenarios(scen, ConstantVelocityPlanner(), "reactive", 2.0, workers=2, progress=False,
                                  backend=b) for b in ("local", "ray")}
     assert res["local"].rows["scenario_id"].tolist() == [sc.scenario_id for sc in scen]
@@ -119,14 +115,13 @@ def test_import_scenarionet_is_byte_identical_on_ray(local_ray, tmp_path, backen
 
 
 @pytest.fixture(scope="module")
-def loop_store(tmp_path_factory):
-    from gradcurriculum.sim.source import synthesize_store
-
-    return synthesize_store(tmp_path_factory.mktemp("loop") / "store", train=2, val=6, seed=11, progress=False)
+def loop_store(sumo_store):
+    return sumo_store  # the session's SUMO store (10 val windows), read only
 
 
 def test_closed_loop_table_is_identical_on_ray(local_ray, loop_store, tmp_path, backends_used):
-    """Three chunks of two scenarios on two workers, a reference planner and a (random) GameFormer."""
+    """A reference planner and a (random) GameFormer on six windows: non-reactive three chunks of two
+    scenarios on two workers, reactive one task per simulation."""
     from gradcurriculum.closedloop import (
         ConstantVelocityPlanner,
         GameFormerPlanner,
@@ -136,21 +131,23 @@ def test_closed_loop_table_is_identical_on_ray(local_ray, loop_store, tmp_path, 
     from gradcurriculum.planner.model import build_model
 
     spy, seen = backends_used
-    spy("gradcurriculum.closedloop.evaluate")
-    scen = scenarios_from_store(loop_store, "val")
-    for planner in (ConstantVelocityPlanner(), GameFormerPlanner(build_model("tiny", dropout=0.0))):
-        res = {b: evaluate_scenarios(scen, planner, "reactive", 2.0, workers=2, progress=False, batch_size=2,
+    spy("gradcurriculum.closedloop.sumo_loop")
+    scen = scenarios_from_store(loop_store, "val", limit=6)
+    planners = (ConstantVelocityPlanner(), GameFormerPlanner(build_model("tiny", dropout=0.0)))
+    runs = [(planner, agents) for planner in planners for agents in ("nonreactive", "reactive")]
+    for planner, agents in runs:
+        res = {b: evaluate_scenarios(scen, planner, agents, 2.0, workers=2, progress=False, batch_size=2,
                                      backend=b) for b in ("local", "ray")}
         local, ray = res["local"].rows, res["ray"].rows
         assert local["scenario_id"].tolist() == [sc.scenario_id for sc in scen]
         pd.testing.assert_frame_equal(local, ray)
         assert res["local"].aggregate == res["ray"].aggregate and res["local"].meta == res["ray"].meta
-    assert seen == ["local", "ray"] * 2
+    assert seen == ["local", "ray"] * len(runs)
 
 
 def test_closed_loop_cli_backend_option(local_ray, loop_store, tmp_path, backends_used):
     spy, seen = backends_used
-    spy("gradcurriculum.closedloop.evaluate")
+    spy("gradcurriculum.closedloop.sumo_loop")
     outs = {}
     for backend in ("local", "ray"):
         rows = tmp_path / f"{backend}.parquet"

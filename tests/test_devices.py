@@ -80,10 +80,9 @@ def test_device_cuda_without_cuda_exits_2_with_one_line(verb):
 
 
 @pytest.fixture(scope="module")
-def tiny_ckpt_and_store(tmp_path_factory):
-    """A hand-written checkpoint of a seeded tiny planner, and a small synthetic store."""
+def tiny_ckpt_and_store(tmp_path_factory, sumo_store):
+    """A hand-written checkpoint of a seeded tiny planner, and the session's small SUMO store."""
     from gradcurriculum.planner.model import build_model
-    from gradcurriculum.sim.source import synthesize_store
     from gradcurriculum.training.checkpoint import CKPT_FORMAT, CKPT_VERSION, META_KEY
 
     root = tmp_path_factory.mktemp("dev")
@@ -93,8 +92,7 @@ def tiny_ckpt_and_store(tmp_path_factory):
             "planner_config": dataclasses.asdict(model.config)}
     ckpt = root / "tiny.ckpt"
     torch.save({META_KEY: meta, "state_dict": {f"model.{k}": v for k, v in model.state_dict().items()}}, ckpt)
-    store = synthesize_store(root / "store", train=2, val=4, seed=5, progress=False)
-    return ckpt, store, model
+    return ckpt, sumo_store, model
 
 
 def test_evaluate_on_the_cpu_records_the_device(tiny_ckpt_and_store):

@@ -18,13 +18,14 @@ def _schema(root, **made):
 def test_a_sumo_demo_store_cut_from_other_simulations_is_refused_not_reused(tmp_path):
     _schema(tmp_path / "old", sumo={"windows_per_sim": 2000})
     with pytest.raises(FileExistsError, match="windows per simulation 2000"):
-        ensure_demo_data(tmp_path / "old", workers=1, engine="sumo")
+        ensure_demo_data(tmp_path / "old", workers=1)
     _schema(tmp_path / "new", sumo={"windows_per_sim": DEMO_SUMO_WINDOWS_PER_SIM})
-    assert ensure_demo_data(tmp_path / "new", workers=1, engine="sumo") == tmp_path / "new" / "data"
+    assert ensure_demo_data(tmp_path / "new", workers=1) == tmp_path / "new" / "data"
 
 
-def test_a_family_demo_store_is_reused_and_another_engine_refused(tmp_path):
-    _schema(tmp_path, synthetic={"seed": 0})
-    assert ensure_demo_data(tmp_path, workers=1, engine="synthetic") == tmp_path / "data"
-    with pytest.raises(FileExistsError, match="not the sumo demo store"):
-        ensure_demo_data(tmp_path, workers=1)  # the default engine is SUMO
+def test_a_store_of_the_demo_size_not_made_by_sumo_is_refused(tmp_path):
+    """An imported store (no ``sumo`` schema section) with the demo's counts is not the demo's store."""
+    _schema(tmp_path, source={"name": "scenarionet"})
+    with pytest.raises(FileExistsError, match="not made by SUMO"):
+        ensure_demo_data(tmp_path, workers=1)
+    assert not (tmp_path / "data" / "manifest.parquet").exists(), "nothing was generated over it"

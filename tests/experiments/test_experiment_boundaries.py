@@ -178,14 +178,14 @@ def test_demo_exit_code_follows_the_runs(monkeypatch, tmp_path, failed, code):
 
     seen = {}
 
-    def fake_run_demo(out, workers, progress=True, engine="synthetic"):
-        seen["progress"], seen["engine"] = progress, engine
+    def fake_run_demo(out, workers, progress=True):  # run_demo's signature: the CLI passes nothing else
+        seen["progress"] = progress
         return _fake_result(Path(out) / "runs", failed), Path(out) / "report" / "report.html"
 
     monkeypatch.setattr(demo, "run_demo", fake_run_demo)
     r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--no-progress"])
     assert r.exit_code == code, r.output
-    assert seen["progress"] is False and seen["engine"] == "sumo"  # the default engine
+    assert seen["progress"] is False
     assert ("failed: method=metadata seed=1: ValueError: broken on purpose" in r.output) == failed
     r = runner.invoke(app, ["demo", "--out", str(tmp_path), "--workers", "0"])
     assert r.exit_code == 2 and "--workers" in r.output
@@ -210,7 +210,7 @@ def test_experiment_run_progress_switch_reaches_the_grid(monkeypatch, store, tmp
 def test_demo_whose_runs_all_failed_reports_them_instead_of_crashing(monkeypatch, store, tmp_path):
     import gradcurriculum.experiments.demo as demo
 
-    monkeypatch.setattr(demo, "ensure_demo_data", lambda root, workers, progress=True, engine="synthetic": store)
+    monkeypatch.setattr(demo, "ensure_demo_data", lambda root, workers, progress=True: store)
     _foreign_run_dir(tmp_path / "runs", "uniform", 1)
     result, report = demo.run_demo(tmp_path, 1, ["methods=[uniform]", "seeds=[1]", "train.epochs=1",
                                                  "closed_loop=false"], progress=False)

@@ -324,12 +324,11 @@ def test_grid_killed_mid_way_resumes(store, tmp_path):
         assert epochs == [1, 2, 3], (m, s, epochs)
 
 
-def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finished):
+def test_closed_loop_scores_join_the_results_on_sumo_data(tmp_path, finished, sumo_store):
     from gradcurriculum.closedloop import evaluate_closed_loop
     from gradcurriculum.experiments.report import build_report
-    from gradcurriculum.sim.source import synthesize_store
 
-    data = synthesize_store(tmp_path / "syn", 16, 4, seed=0, workers=1, progress=False)
+    data = sumo_store  # read only: the grid writes under its out
     cfg = load_grid_config("tiny", [f"data={data}", f"out={tmp_path / 'g'}", "methods=[uniform]", "seeds=[1]",
                                     "closed_loop=true", "closed_loop_limit=2", "closed_loop_horizon_s=2.0",
                                     "train.epochs=1", "progress=false"])
@@ -355,7 +354,7 @@ def test_closed_loop_scores_join_the_results_on_synthetic_data(tmp_path, finishe
     gifs = [p for _, _, p in rep.figures if p.suffix == ".gif"]
     assert len(gifs) == 2 and all(p.read_bytes()[:6] in (b"GIF89a", b"GIF87a") for p in gifs)
     assert "data:image/gif;base64," in (tmp_path / "report" / "report.html").read_text()
-    # A store of hand-made (non-synthetic) scenarios cannot be re-simulated: no closed-loop metrics there.
+    # A store of hand-made (not simulated) scenarios cannot be re-simulated: no closed-loop metrics there.
     assert "cls_nr" not in set(finished[1].results["metric"])
     # closed_loop_agents=[nonreactive] drives that mode only, for the runs and the baselines alike.
     nr_only = run_grid(load_grid_config("tiny", [f"data={data}", f"out={tmp_path / 'g_nr'}", "methods=[uniform]",

@@ -20,12 +20,10 @@ from gradcurriculum.experiments.report import build_report
 
 
 @pytest.fixture(scope="module")
-def grid(tmp_path_factory):
-    """A synthetic store and a one-seed grid with TracIn + metadata scores (hybrid) and the closed loop."""
-    from gradcurriculum.sim.source import synthesize_store
-
+def grid(tmp_path_factory, sumo_store):
+    """The session's SUMO store and a one-seed grid with TracIn + metadata scores (hybrid) and the closed loop."""
     root = tmp_path_factory.mktemp("artifacts")
-    data = synthesize_store(root / "syn", 16, 4, seed=0, workers=1, progress=False)
+    data = shutil.copytree(sumo_store, root / "sumo")  # a copy: a test below moves the store away for a while
     cfg = load_grid_config("tiny", [f"data={data}", f"out={root / 'g'}", "methods=[uniform,hybrid]", "seeds=[1]",
                                     "max_parallel=1", "closed_loop=true", "closed_loop_limit=2",
                                     "closed_loop_horizon_s=2.0", "train.epochs=1", "progress=false"])

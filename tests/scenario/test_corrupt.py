@@ -319,11 +319,15 @@ def test_store_without_train_split_or_already_corrupted_fails_in_one_line(src, t
     assert "not empty" in r.output and len(r.output.splitlines()) == 1
 
 
-def test_synthetic_schema_is_kept_so_validation_still_re_simulates(tmp_path):
-    from gradcurriculum.closedloop.scenarios import scenarios_from_store
-    from gradcurriculum.sim.source import synthesize_store
+def test_sumo_schema_is_kept_so_validation_still_re_simulates(sumo_store, tmp_path):
+    from gradcurriculum.closedloop import ConstantVelocityPlanner, evaluate_scenarios, scenarios_from_store
 
-    synthesize_store(tmp_path / "synth", 24, 6, 0, workers=1, progress=False)
-    out, _ = _corrupt(tmp_path / "synth", tmp_path / "c", "reverse-turn", 0.25, 0)
-    assert out.schema["synthetic"] == ScenarioStore(tmp_path / "synth").schema["synthetic"]
-    assert len(scenarios_from_store(tmp_path / "c", "val")) == 6
+    source = ScenarioStore(sumo_store)
+    out, _ = _corrupt(sumo_store, tmp_path / "c", "reverse-turn", 0.25, 0)
+    assert out.manifest["corrupted"].any(), "some SUMO training windows turn enough to be reversed"
+    assert out.schema["sumo"] == source.schema["sumo"] and out.schema["sumo"]["simulations"]
+    val = scenarios_from_store(tmp_path / "c", "val")
+    assert [sc.scenario_id for sc in val] == source.manifest.loc[source.rows("val"), "scenario_id"].tolist()
+    # Re-simulated from the kept schema: the loop checks the step-0 features against the stored rows.
+    res = evaluate_scenarios(val[:1], ConstantVelocityPlanner(), "nonreactive", 0.5, progress=False)
+    assert res.rows["scenario_id"].tolist() == [val[0].scenario_id]

@@ -174,11 +174,12 @@ def test_info_reports_groups(logs_store):
     assert info["num_groups"] == 4 and info["extra_columns"] == ["weather"]
 
 
-def test_progress_switch_on_synth_and_imports(small_store, tmp_path):
+def test_progress_switch_on_synth_and_imports(small_store, tmp_path, short_sumo):
     for flag, shown in (("--progress", True), ("--no-progress", False)):
-        r = invoke("synth", "--engine", "synthetic", "--out", tmp_path / flag, "--train", 2, "--val", 1,
+        # Seed 3: the first simulation of each split gives its window (two short simulations in all).
+        r = invoke("synth", "--out", tmp_path / flag, "--train", 1, "--val", 1, "--seed", 3, "--net", short_sumo,
                    "--workers", 1, flag)
-        assert ("synthetic train" in r.output) is shown, r.output
+        assert ("sumo train" in r.output) is shown, r.output
     invoke("export-npz", small_store[0], "--out", tmp_path / "npz")
     for flag, shown in (("--progress", True), ("--no-progress", False)):
         r = invoke("import-npz", tmp_path / "npz", "--out", tmp_path / f"npz{flag}", "--split-from-subdirs",

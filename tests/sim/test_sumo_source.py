@@ -252,12 +252,12 @@ def test_cli_synth_sumo_with_user_net(tmp_path, short_runs):
                               str(tmp_path / "s"), "--train", "6", "--val", "2", "--workers", "1", "--no-progress"])
     assert res.exit_code == 0, res.output
     assert len(ScenarioStore(tmp_path / "s")) == 8
-    family = ["data", "synth", "--engine", "synthetic", "--train", "2"]
-    res = runner.invoke(app, [*family, "--net", str(FIXTURE), "--out", str(tmp_path / "t")])
-    assert res.exit_code != 0 and "--net needs --engine sumo" in res.output
-    res = runner.invoke(app, [*family, "--windows-per-sim", "5", "--out", str(tmp_path / "u")])
-    assert res.exit_code != 0 and "--windows-per-sim needs --engine sumo" in res.output
+    # The removed family simulator is refused by name, with what replaced it; nothing is written.
+    res = runner.invoke(app, ["data", "synth", "--engine", "synthetic", "--train", "2", "--out", str(tmp_path / "u")])
+    assert res.exit_code != 0 and "synthetic" in res.output and "removed" in res.output
     assert not (tmp_path / "u").exists()
+    res = runner.invoke(app, ["data", "synth", "--mix", "cut_in", "--train", "2", "--out", str(tmp_path / "v")])
+    assert res.exit_code != 0 and "not type=share" in res.output
     res = runner.invoke(app, ["data", "info", str(tmp_path / "s")])
     assert res.exit_code == 0 and "scenario_type" in res.output
 
@@ -312,3 +312,23 @@ def test_scripted_cut_ins(monkeypatch):
     # SUMO's own drivers change lanes now and then; the scripted cut-ins add more.
     assert _same_edge_lane_changes(cutting) >= _same_edge_lane_changes(calm) + 5
     assert events._uniforms(3, 120, "v7", "cut_in") != events._uniforms(3, 120, "v7")  # draws of their own
+
+
+def test_simulations_that_give_no_window_do_not_fill_a_round(monkeypatch):
+    """A split whose first simulations gave nothing plans one more at a time, not all up to max_sims at once
+    (the mean yield 0 of the old estimate planned every remaining simulation in one round)."""
+    calls = []
+
+    def fake(task):
+        plan, _mix, _limit = task
+        calls.append(plan.index)
+        if plan.index < 2:  # the first two simulations give no admissible window
+            return {f.name: np.zeros((0, *f.shape), f.dtype) for f in sumo.FIELDS}, []
+        return ({f.name: np.zeros((1, *f.shape), f.dtype) for f in sumo.FIELDS},
+                [{"scenario_type": "stationary", "scenario_id": f"w{plan.index}"}])
+
+    monkeypatch.setattr(sumo, "simulate_windows", fake)
+    monkeypatch.setattr(sumo, "expected_yield", lambda plan, cap: 0.0)  # as a yield-0 network would measure
+    out = list(sumo.generate(1, seed=0, split="train", net=FIXTURE, workers=1, progress=False))
+    assert [m["scenario_id"] for _, m in out] == ["w2"]
+    assert calls == [0, 1, 2]  # one simulation per round until one gives a window

@@ -1,15 +1,15 @@
 """The manifest's ``group`` column as every importer fills it, and split-on-import (``split_spec``)."""
 
 import numpy as np
+import pandas as pd
 import pytest
 from sourcedata import sn_scenario, write_av2_dir, write_pickle
 
 from gradcurriculum.scenario.sources.argoverse2 import import_av2_dir
 from gradcurriculum.scenario.sources.gameformer_npz import import_npz_dir, sample_to_npz_arrays
 from gradcurriculum.scenario.sources.scenarionet import ScenarioNetError, import_scenarionet_dir
-from gradcurriculum.scenario.splits import SplitSpec
+from gradcurriculum.scenario.splits import SplitSpec, assign_splits
 from gradcurriculum.scenario.store import ScenarioStore
-from gradcurriculum.sim.source import synthesize_store
 from scenes import make_items
 
 
@@ -65,11 +65,19 @@ def test_npz_group_is_the_file_stem_and_split_on_import(tmp_path):
     assert sorted(m["split"]) == ["train", "train", "val", "val"]
 
 
-def test_synthetic_group_is_the_road_network(tmp_path):
-    synthesize_store(tmp_path / "s", 6, 2, seed=0, progress=False)
-    m = ScenarioStore(tmp_path / "s").manifest
-    assert m["group"].notna().all() and (m["group"].str.len() > 0).all()
-    assert (m["group"] == m["map_name"]).all()  # the generated road network is the map
+def test_sumo_group_is_the_simulation_and_a_group_split_never_shares_one(sumo_store):
+    store = ScenarioStore(sumo_store)  # seed 0, one network: its windows come from several simulations
+    m = store.manifest
+    expected = [f"sumo_{net}_0_{split}_{sim}" for net, split, sim in zip(m["map_name"], m["split"], m["sumo_sim"])]
+    assert m["group"].tolist() == expected
+    listed = {(s["split"], int(s["index"])): s["group"] for s in store.schema["sumo"]["simulations"]}
+    assert m["group"].tolist() == [listed[(sp, int(i))] for sp, i in zip(m["split"], m["sumo_sim"])]
+    assert m["map_name"].nunique() == 1 and m["group"].nunique() >= 4  # the group is not the map
+    assert (m.groupby("group")["split"].nunique() == 1).all()  # train and val simulate apart
+    for seed in range(3):  # a re-split by group keeps every simulation on one side
+        split = pd.Series(assign_splits(m, SplitSpec(0.3, "group", seed=seed)), index=m.index)
+        assert set(split) == {"train", "val"}
+        assert (split.groupby(m["group"]).nunique() == 1).all()
 
 
 def test_stride_is_checked_once_at_the_import(tmp_path):

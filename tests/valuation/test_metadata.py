@@ -135,13 +135,14 @@ def reference_features(s: dict) -> dict[str, float]:
     return out
 
 
-def test_vectorised_features_equal_the_reference_loops():
+def test_vectorised_features_equal_the_reference_loops(sumo_store):
     from gradcurriculum.planner.testing import random_sample
-    from gradcurriculum.sim.source import generate
+    from gradcurriculum.scenario.store import ScenarioStore
 
-    # Random scenes (agents everywhere) and simulated ones (the default family mix).
+    # Random scenes (agents everywhere) and simulated ones (SUMO city traffic, the session's store).
     rng = np.random.default_rng(7)
-    simulated = [sample for sample, _ in generate(24, seed=5, split="train", progress=False)]
+    store = ScenarioStore(sumo_store)
+    simulated = [store.sample(int(r)) for r in store.rows("train")[:24]]
     samples = [random_sample(rng) for _ in range(12)] + simulated
     f = features_from_arrays(stack(samples))
     for i, sample in enumerate(samples):

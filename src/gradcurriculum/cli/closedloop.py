@@ -22,7 +22,7 @@ def evaluate_closed_loop_cmd(
     ckpt: Path = typer.Option(None, "--ckpt", help="Planner checkpoint (required for gameformer, refused for "
                               "expert and constant-*; for --planner ridge an optional ridge .npz, e.g. a grid's "
                               "baselines/ridge.npz)."),
-    data: Path = typer.Option(..., "--data", help="A synthetic or SUMO store (the scenarios are re-simulated)."),
+    data: Path = typer.Option(..., "--data", help="A SUMO store (from data synth; its windows are re-simulated)."),
     split: str = typer.Option("val", "--split", callback=check_split, help="Split to evaluate (train, val, test)."),
     agents: str = typer.Option("nonreactive", help="nonreactive (log replay) or reactive (IDM / yielding agents)."),
     horizon: float = typer.Option(15.0, "--horizon", callback=_positive, help="Simulated seconds per scenario (> 0)."),

@@ -63,7 +63,9 @@ def _split_spec(val_fraction: float | None, by: str, seed: int, split: str | Non
 
 def _engine_choice(value: str) -> str:
     if value not in ENGINES:
-        raise typer.BadParameter(f"{value!r} is not one of {', '.join(ENGINES)}")
+        removed = " (the family simulator 'synthetic' was removed: SUMO gives its cut-ins and hard brakes)"
+        raise typer.BadParameter(f"{value!r} is not one of {', '.join(ENGINES)}"
+                                 + (removed if value == "synthetic" else ""))
     return value
 
 
@@ -75,21 +77,19 @@ def data_synth(
     seed: int = typer.Option(0, help="Seed; the same seed gives byte-identical stores."),
     engine: str = typer.Option(
         DEFAULT_ENGINE, "--engine", callback=_engine_choice,
-        help="sumo: urban street networks simulated by Eclipse SUMO (libsumo), the default; synthetic: the "
-             "embedded family simulator (single roads and junctions, scripted scenario families).",
+        help="sumo: urban street networks simulated by Eclipse SUMO (libsumo), the only engine.",
     ),
     net: Path = typer.Option(
-        None, "--net", help="sumo: simulate on this SUMO .net.xml(.gz), e.g. a city converted from OpenStreetMap "
+        None, "--net", help="Simulate on this SUMO .net.xml(.gz), e.g. a city converted from OpenStreetMap "
                             "with netconvert (default: the shipped generated networks)."
     ),
     mix: str = typer.Option(
-        None, help="Scenario-type shares, e.g. 'cut_in=0.3,following_lane_with_lead=0.7'. synthetic: family shares "
-                   "(default nuPlan-like); sumo: tag shares met by choosing windows by their tag (default: SUMO's "
-                   "own mix; types: gradcurriculum.scenario.tags.TAGS)."
+        None, help="Scenario-type shares, e.g. 'cut_in=0.3,following_lane_with_lead=0.7', met by choosing windows "
+                   "by their tag (default: SUMO's own mix; types: gradcurriculum.scenario.tags.TAGS)."
     ),
     windows_per_sim: int = typer.Option(
         None, "--windows-per-sim", min=1,
-        help="sumo: most windows one simulation gives (default 2000, and at most a tenth of the split). Fewer "
+        help="Most windows one simulation gives (default 2000, and at most a tenth of the split). Fewer "
              "means more simulations: more networks and demands per split, slower generation."
     ),
     workers: int = WORKERS,
@@ -98,29 +98,17 @@ def data_synth(
     overwrite: bool = OVERWRITE,
     progress: bool = PROGRESS,
 ) -> None:
-    """Simulate scenarios (SUMO city traffic by default, or the family simulator) and write them to a store."""
+    """Simulate city traffic in SUMO, cut it into scenario windows and write them to a store."""
     try:
-        if engine == "sumo":
-            from gradcurriculum.sim.families import parse_shares
-            from gradcurriculum.sim.sumo import source as sumo
+        from gradcurriculum.sim.sumo import source as sumo
 
-            shares = parse_shares(mix) if mix else None
-            path = sumo.synthesize_store(out, train, val, seed, net, shares, workers, overwrite, progress=progress,
-                                         backend=backend, address=address,
-                                         windows_per_sim=windows_per_sim or sumo.WINDOWS_PER_SIM)
-        else:
-            from gradcurriculum.sim import source as synthetic
-
-            if net is not None:
-                fail("--net needs --engine sumo")
-            if windows_per_sim is not None:
-                fail("--windows-per-sim needs --engine sumo")
-            mix_shares = synthetic.parse_mix(mix) if mix else None
-            path = synthetic.synthesize_store(out, train, val, seed, mix_shares, workers, overwrite,
-                                              progress=progress, backend=backend, address=address)
+        shares = sumo.parse_mix(mix) if mix else None
+        path = sumo.synthesize_store(out, train, val, seed, net, shares, workers, overwrite, progress=progress,
+                                     backend=backend, address=address,
+                                     windows_per_sim=windows_per_sim or sumo.WINDOWS_PER_SIM)
     except ImportError as e:
         fail(f"{e}; the SUMO engine needs libsumo: pip install libsumo==1.28.0 (a dependency of gradcurriculum)"
-             if engine == "sumo" and "Ray" not in str(e) else str(e))
+             if "Ray" not in str(e) else str(e))
     except (ValueError, FileExistsError, FileNotFoundError, KeyError) as e:
         fail(str(e))
     typer.echo(f"wrote {train} train + {val} val scenarios to {path}")
@@ -228,7 +216,7 @@ def data_filter(
 
 @app.command("corrupt")
 def data_corrupt(
-    store_dir: Path = typer.Argument(..., help="A store directory with a train split (synthetic or imported)."),
+    store_dir: Path = typer.Argument(..., help="A store directory with a train split (from data synth or imported)."),
     out: Path = typer.Option(..., "--out", help="Store directory to create."),
     fraction: float = typer.Option(..., "--fraction", help="Share of the training scenarios to corrupt (0 < F <= 1)."),
     kind: str = typer.Option(..., "--kind", help="swap-future | noisy-future | reverse-turn | stale-map "

@@ -7,7 +7,6 @@ from pathlib import Path
 import typer
 
 from gradcurriculum.cli._common import fail
-from gradcurriculum.sim import DEFAULT_ENGINE
 
 EXIT_RUNS_FAILED = 1  # the verb ran, but some runs (or the baselines) failed; 2 stays "bad input"
 PROGRESS = typer.Option(None, "--progress/--no-progress",
@@ -175,9 +174,6 @@ def demo(
     out: Path = typer.Option(Path("demo"), "--out", help="Directory for the data, the runs and the report."),
     workers: int = typer.Option(2, min=1, help="Processes for data generation and concurrent runs."),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Progress bars on stderr."),
-    engine: str = typer.Option(DEFAULT_ENGINE, "--engine", help="sumo (city traffic from Eclipse SUMO, the "
-                               "default; closed loop non-reactive only) or synthetic (the family simulator; closed "
-                               "loop non-reactive and reactive)."),
 ) -> None:
     """The main job: simulate the embedded dataset, run the demo grid, write the report (resumes if interrupted).
 
@@ -189,7 +185,7 @@ def demo(
     from gradcurriculum.scenario.store import StoreError
 
     try:
-        result, report_path = run_demo(out, workers, progress=progress, engine=engine)
+        result, report_path = run_demo(out, workers, progress=progress)
     except GridRunError as e:
         _fail_runs(str(e))
     except (ConfigError, GridError, StoreError, FileExistsError, ValueError, ImportError) as e:

@@ -1,11 +1,12 @@
-"""Closed-loop evaluation in the embedded simulator (nuPlan-style, non-reactive and reactive agents).
+"""Closed-loop evaluation in SUMO (nuPlan-style, non-reactive and reactive agents).
 
     from gradcurriculum.closedloop import evaluate_closed_loop
-    res = evaluate_closed_loop("runs/x/best.ckpt", "data/synth", agents="reactive", limit=64, workers=2)
+    res = evaluate_closed_loop("runs/x/best.ckpt", "data/sumo", agents="reactive", limit=64, workers=2)
     res.aggregate["cls_r"], res.rows  # score 0-100, one row per scenario
 
-- ``scenarios``: restart a stored synthetic scenario from its simulator spec;
-- ``simulation``: the 10 Hz loop (features -> planner -> tracker -> agents);
+- ``scenarios``: which stores can be re-simulated (SUMO stores) and their windows;
+- ``simulation``: the 10 Hz loop (features -> planner -> tracker -> agents) and its rollout;
+- ``sumo_loop``: SUMO windows restarted at their present: the log, the SUMO world, live SUMO agents;
 - ``controller``: kinematic bicycle with actuator limits and an LQR path tracker;
 - ``planners``: the ``Planner`` Protocol, GameFormer, expert log replay, and the baselines
   (constant velocity, constant acceleration, ridge; ``planner.baselines``);
@@ -26,13 +27,14 @@ from gradcurriculum.closedloop.planners import (
     RidgePlanner,
     baseline_planners,
 )
-from gradcurriculum.closedloop.scenarios import ClosedLoopScenario, scenarios_from_specs, scenarios_from_store
+from gradcurriculum.closedloop.scenarios import scenarios_from_store
 from gradcurriculum.closedloop.simulation import ClosedLoopRollout, ClosedLoopWorld, run_closed_loop
+from gradcurriculum.closedloop.sumo_loop import SumoScenario
 
-__all__ = ["ClosedLoopError", "ClosedLoopResult", "ClosedLoopRollout", "ClosedLoopScenario", "ClosedLoopWorld",
+__all__ = ["ClosedLoopError", "ClosedLoopResult", "ClosedLoopRollout", "ClosedLoopWorld",
            "ConstantAccelerationPlanner", "ConstantVelocityPlanner", "ExpertReplayPlanner", "GameFormerPlanner",
-           "PlanContext", "Planner", "RidgePlanner", "animate_rollout", "baseline_planners", "evaluate_closed_loop",
-           "evaluate_scenarios", "run_closed_loop", "scenarios_from_specs", "scenarios_from_store"]
+           "PlanContext", "Planner", "RidgePlanner", "SumoScenario", "animate_rollout", "baseline_planners",
+           "evaluate_closed_loop", "evaluate_scenarios", "run_closed_loop", "scenarios_from_store"]
 
 
 def animate_rollout(rollout, out_path, **kwargs):

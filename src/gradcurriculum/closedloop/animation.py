@@ -40,7 +40,7 @@ def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int
     from matplotlib.patches import Polygon
 
     ro = rollout
-    geo = rollout_map(ro)  # synthetic network or SUMO map (metrics.RolloutMap)
+    geo = rollout_map(ro)  # the lanes around the rollout (metrics.RolloutMap)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     length, width, rear = ego_size(ro)

@@ -1,19 +1,17 @@
-"""``evaluate_closed_loop``: a planner over one split of a synthetic or SUMO store, fanned out by the task map.
+"""``evaluate_closed_loop``: a planner over one split of a SUMO store, fanned out by the task map.
 
-Scenarios are simulated in chunks of ``batch_size`` (one planner call per step for the
-whole chunk); chunks are ``parallel.task_map`` jobs (``workers`` local processes, forked
-where available, or Ray tasks at ``address``), consumed in order, with a progress bar over
-scenarios. The job (scenarios, planner, options) is sent once as the map's ``shared`` value
-(each pool worker's initializer, or Ray's object store), not with every chunk. A scenario's
-result does not depend on its chunk companions, the worker count or the backend (the
-simulator's batches never couple scenarios and the planner runs in eval mode), so results
-are deterministic. SUMO windows (``sumo_loop.SumoScenario``) run one ``task_map`` task per
-SUMO simulation instead (libsumo allows one simulation per process; see ``sumo_loop``).
+Windows run as ``parallel.task_map`` jobs (``workers`` local processes, forked where available, or Ray
+tasks at ``address``), consumed in order, with a progress bar over windows: non-reactive, chunks of at most
+``batch_size`` windows of any simulations (one planner call per step for the whole chunk); reactive, one
+task per SUMO simulation (libsumo allows one simulation per process; see ``sumo_loop.evaluate_sumo``). The
+job (planner, options) is sent once as the map's ``shared`` value. A window's result does not depend on its
+chunk companions, the worker count or the backend (the planner runs in eval mode), so results are
+deterministic.
 
-``device``: the planner is loaded on the CPU and each worker moves a GameFormer network to
-the device (``on_device``) and the simulator's CPU batches with it; plans come back to the
-CPU. A CUDA device on the local pool uses spawned workers (CUDA does not survive a fork); on
-Ray each task then asks for one GPU and uses the one Ray gives it.
+``device``: the planner is loaded on the CPU and each worker moves a GameFormer network to the device
+(``on_device``) with the loop's CPU batches; plans come back to the CPU. A CUDA device on the local pool
+uses spawned workers (CUDA does not survive a fork); on Ray each task then asks for one GPU and uses the
+one Ray gives it.
 """
 
 from __future__ import annotations
@@ -25,7 +23,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from gradcurriculum.closedloop.metrics import aggregate, scenario_metrics
+from gradcurriculum.closedloop.metrics import aggregate
 from gradcurriculum.closedloop.planners import (
     UNFITTED_REFERENCES,
     ClosedLoopError,
@@ -33,10 +31,9 @@ from gradcurriculum.closedloop.planners import (
     Planner,
     resolve_planner,
 )
-from gradcurriculum.closedloop.scenarios import ClosedLoopScenario, scenarios_from_store
-from gradcurriculum.closedloop.simulation import AGENT_MODES, ClosedLoopWorld
+from gradcurriculum.closedloop.scenarios import scenarios_from_store
+from gradcurriculum.closedloop.simulation import AGENT_MODES
 from gradcurriculum.devices import resolve_device
-from gradcurriculum.parallel import task_map
 
 BATCH_SIZE = 16
 
@@ -77,53 +74,34 @@ def placement(backend: str, device: torch.device) -> tuple[str, float, str]:
     return str(device), 0, "spawn"
 
 
-def _run_chunk(task: tuple[int, int], job: dict) -> list[dict]:
-    lo, hi = task
-    torch.set_num_threads(job["threads"])
-    world = ClosedLoopWorld(job["scenarios"][lo:hi], job["agents"], job["horizon_s"])
-    rollouts = world.run(on_device(job["planner"], job["device"]), job["replan_every"])
-    return [scenario_metrics(r) for r in rollouts]
+def evaluate_scenarios(scenarios: list, planner: Planner, agents: str = "nonreactive", horizon_s: float = 15.0,
+                       workers: int = 1, progress: bool = True, replan_every: int = 1, batch_size: int = BATCH_SIZE,
+                       *, backend: str = "local", address: str | None = None, device: str | torch.device = "cpu",
+                       log_cache: str | Path | None = None) -> ClosedLoopResult:
+    """Closed-loop metrics of ``planner`` on SUMO windows (``sumo_loop.SumoScenario``, ``scenarios_from_store``).
 
-
-def evaluate_scenarios(scenarios: list[ClosedLoopScenario], planner: Planner, agents: str = "nonreactive",
-                       horizon_s: float = 15.0, workers: int = 1, progress: bool = True, replan_every: int = 1,
-                       batch_size: int = BATCH_SIZE, *, backend: str = "local", address: str | None = None,
-                       device: str | torch.device = "cpu", log_cache: str | Path | None = None) -> ClosedLoopResult:
-    """Closed-loop metrics of ``planner`` on the given scenarios.
-
-    ``backend`` / ``address`` / ``workers``: ``parallel.task_map`` (chunks of ``batch_size`` scenarios, or
-    one SUMO simulation, per job); ``device``: where a GameFormer planner runs (``devices.resolve_device``);
-    ``log_cache``: a folder for the re-simulated logs of SUMO windows (``sumo_loop.simulate_log``).
+    ``backend`` / ``address`` / ``workers``: ``parallel.task_map`` (a chunk of at most ``batch_size``
+    windows, or reactive one SUMO simulation, per job); ``device``: where a GameFormer planner runs
+    (``devices.resolve_device``); ``log_cache``: a folder for the re-simulated logs (``sumo_loop.simulate_log``).
     """
     if agents not in AGENT_MODES:
         raise ClosedLoopError(f"agents must be one of {AGENT_MODES}, got {agents!r}")
     from gradcurriculum.closedloop.sumo_loop import SumoScenario, evaluate_sumo
 
+    bad = [type(sc).__name__ for sc in scenarios if not isinstance(sc, SumoScenario)]
+    if bad:
+        raise ClosedLoopError(f"the closed loop restarts SUMO windows (closedloop.scenarios_from_store), got {bad[0]}")
     name = getattr(planner, "name", type(planner).__name__)
     worker_device, gpus, start = placement(backend, resolve_device(device))
     # One torch thread per task unless the loop runs here alone, so every backend computes the same bits.
     threads = torch.get_num_threads() if backend == "local" and workers <= 1 else 1
     meta = {"agents": agents, "horizon_s": horizon_s, "replan_every": replan_every, "planner": name,
-            "device": worker_device}
-    if scenarios and all(isinstance(sc, SumoScenario) for sc in scenarios):
-        desc = f"closed loop ({agents}, {name}, SUMO)"
-        with tqdm(total=len(scenarios), disable=not progress, desc=desc, unit="scenario") as bar:
-            rows = evaluate_sumo(scenarios, planner, agents, horizon_s, workers, replan_every, batch_size, bar,
-                                 backend=backend, address=address, device=worker_device, threads=threads,
-                                 gpus_per_task=gpus, start=start, log_cache=log_cache)
-        df = pd.DataFrame(rows)
-        return ClosedLoopResult(df, aggregate(df, agents), {**meta, "engine": "sumo"})
-    tasks = [(lo, min(lo + batch_size, len(scenarios))) for lo in range(0, len(scenarios), batch_size)]
-    job = dict(scenarios=scenarios, planner=planner, agents=agents, horizon_s=horizon_s,
-               replan_every=replan_every, threads=threads, device=worker_device)
-    rows: list[dict] = []
-    with tqdm(total=len(scenarios), disable=not progress, desc=f"closed loop ({agents}, {name})",
-              unit="scenario") as bar, \
-            task_map(backend, min(int(workers), max(1, len(tasks))), address, shared=job, gpus_per_task=gpus,
-                     start=start) as imap:
-        for (lo, hi), chunk in zip(tasks, imap(_run_chunk, tasks)):
-            rows += chunk
-            bar.update(hi - lo)
+            "device": worker_device, "engine": "sumo"}
+    with tqdm(total=len(scenarios), disable=not progress, desc=f"closed loop ({agents}, {name}, SUMO)",
+              unit="scenario") as bar:
+        rows = evaluate_sumo(scenarios, planner, agents, horizon_s, workers, replan_every, batch_size, bar,
+                             backend=backend, address=address, device=worker_device, threads=threads,
+                             gpus_per_task=gpus, start=start, log_cache=log_cache)
     df = pd.DataFrame(rows)
     return ClosedLoopResult(df, aggregate(df, agents), meta)
 
@@ -140,8 +118,8 @@ def evaluate_closed_loop(ckpt_or_planner, data_dir: str | Path, split: str = "va
     but not used); ``planner="ridge"``
     the ridge baseline, from a ``RidgeModel`` or a ridge ``.npz`` path in the checkpoint
     argument, or fitted on the store's ``train`` split when that is None. Raises
-    ``ClosedLoopError`` for a store that cannot be re-simulated (neither synthetic nor SUMO: imported
-    from real data; the engine follows the store's schema) or a
+    ``ClosedLoopError`` for a store that cannot be re-simulated (not a SUMO store: imported from real
+    data) or a
     planner whose features do not match the simulator's, ``CheckpointError`` / ``StoreError``
     for unreadable inputs, ``devices.DeviceError`` for a device this machine lacks. ``backend`` /
     ``address`` / ``workers`` / ``device`` / ``log_cache``: ``evaluate_scenarios``; a checkpoint is loaded on

@@ -1,8 +1,9 @@
 """Closed-loop metrics of one rollout, after nuPlan's definitions, and the closed-loop score.
 
-Notation: frames f = 0 .. F-1 at dt = 0.1 s from the present; the ego box is nuPlan's
-(5.176 m x 2.297 m, centre 1.461 m ahead of the rear axle); agent boxes are their sizes
-at their centres; "overlap" is an exact oriented-box intersection test.
+Notation: frames f = 0 .. F-1 at dt = 0.1 s from the present; the ego box is the SUMO car the window
+was cut from (``ego_size``; nuPlan's 5.176 m x 2.297 m ego, centre 1.461 m ahead of the rear axle, for
+a rollout without one); agent boxes are their sizes at their centres; "overlap" is an exact
+oriented-box intersection test. The map is the rollout's ``map_geometry`` (``sumo_loop.SumoMap``).
 
 Multipliers (a scenario's score is their product times the weighted average):
 
@@ -13,19 +14,19 @@ Multipliers (a scenario's score is their product times the weighted average):
   bumper -> active-rear (not at fault); else active-lateral, at fault iff the ego box
   overlaps two or more lanes or a corner is outside the drivable area. 0 with any at-fault
   collision with a vehicle, cyclist or pedestrian (nuPlan's 0.5 for static objects only
-  does not arise: the synthetic world has no static objects besides parked vehicles, which
-  are vehicles). ``collisions`` counts collisions of any kind.
+  does not arise: the SUMO world has no static objects). ``collisions`` counts collisions of any kind.
 - ``drivable_area_compliance`` in {0, 1}: 1 iff max over frames and ego corners of the
   distance outside the drivable area (the union of every lane and connector, each its
-  centreline buffered by half the lane width; lanes that end at the map's edge continue
-  60 m straight) is <= 0.3 m.
+  centreline buffered by half its width, and SUMO's junction outlines; lanes that leave
+  the network continue 60 m straight) is <= 0.3 m.
 - ``driving_direction_compliance`` in {0, 0.5, 1}: per frame the ego's displacement is
   projected on the direction of the lane it is in (of the lanes within half a lane width
   of the rear axle, the one best aligned with the ego; none: 0). With W = max over 1-s
   windows of the summed negative progress [m]: 1 if W <= 2, 0.5 if W <= 6, else 0.
 - ``making_progress`` in {0, 1}: 1 iff ``progress`` >= 0.2.
 - ``red_light_compliance`` in {0, 1} (not in nuPlan's score, see ``score``): 0 iff the
-  ego's front bumper crosses the stop line of its lane while the light is red.
+  ego's front bumper passes a stop line by more than 0.3 m while its light is red
+  (``SumoMap.red_light_runs``).
 
 Weighted average (weights 5, 5, 4, 2):
 
@@ -38,7 +39,7 @@ Weighted average (weights 5, 5, 4, 2):
   1.0 s; TTC = the first tau at which the ego box overlaps an agent that is alive, not
   already overlapping and ahead of the ego's rear axle. 0 iff some TTC < 0.95 s.
 - ``speed_limit_compliance`` in [0, 1]: with the speed limit of the lane the ego is in
-  (scenario limit x lane speed class), 1 - sum_f max(0, v_f - limit_f) dt / (2.23 m/s x
+  (SUMO's lane speed), 1 - sum_f max(0, v_f - limit_f) dt / (2.23 m/s x
   duration), clipped at 0.
 - ``comfortable`` in {0, 1}: after a Savitzky-Golay filter (window 15 frames, order 2;
   derivatives from the same filter): longitudinal acceleration in [-4.05, 2.40] m/s^2,
@@ -65,15 +66,12 @@ import shapely
 from scipy.signal import savgol_filter
 
 from gradcurriculum.closedloop.controller import WHEELBASE
-from gradcurriculum.closedloop.simulation import ClosedLoopRollout, project_on_routes
-from gradcurriculum.scenario.contract import DT_S, PEDESTRIAN, RED
+from gradcurriculum.closedloop.simulation import ClosedLoopRollout
+from gradcurriculum.scenario.contract import DT_S, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH, PEDESTRIAN
 from gradcurriculum.scenario.features import wrap_angle
-from gradcurriculum.sim.expert import EGO_FRONT, EGO_LENGTH, EGO_REAR_TO_CENTER, EGO_WIDTH
-from gradcurriculum.sim.roads import CONNECTOR, WALKWAY
 
 STOPPED_MPS = 0.05
 DRIVABLE_TOL_M = 0.3
-EDGE_EXTENSION_M = 60.0
 TTC_BOUND_S, TTC_HORIZON_S = 0.95, 1.0
 OVERSPEED_MPS = 2.23
 COMFORT = {"lon_acc_min": -4.05, "lon_acc_max": 2.40, "lat_acc": 4.89, "yaw_rate": 0.95, "yaw_acc": 1.93,
@@ -118,8 +116,8 @@ def ego_box(ego: np.ndarray, rear_to_centre: float = EGO_REAR_TO_CENTER):
 
 
 class RolloutMap(Protocol):
-    """The map geometry the metrics and the animation read (``MapGeometry`` for the embedded simulator's
-    networks, ``closedloop.sumo_loop.SumoMap`` for SUMO networks); a rollout's comes from ``rollout_map``."""
+    """The map geometry the metrics and the animation read (``closedloop.sumo_loop.SumoMap``); a rollout's comes
+    from ``rollout_map``."""
 
     drivable: object  # shapely geometry: the drivable area
     points: np.ndarray  # (P, 2) lane centreline points
@@ -135,76 +133,10 @@ class RolloutMap(Protocol):
 
 
 def rollout_map(ro) -> RolloutMap:
-    """The rollout's own map (``map_geometry``, SUMO rollouts) or its network's, built once per network."""
-    geo = getattr(ro, "map_geometry", None)
-    return geo if geo is not None else MapGeometry.of(ro.net)
-
-
-class MapGeometry:
-    """The drivable area and the lanes of a network (local frame), built once per network."""
-
-    _cache: dict = {}
-
-    def __init__(self, net):
-        half = 0.5 * net.lane_width
-        lanes = [ln for ln in net.lanes if ln.kind != WALKWAY]
-        polys = []
-        for ln in lanes:
-            xy = ln.xy
-            if not ln.successors:
-                d = xy[-1] - xy[-2]
-                xy = np.vstack([xy, xy[-1] + EDGE_EXTENSION_M * d / np.hypot(*d)])
-            if not ln.predecessors:
-                d = xy[1] - xy[0]
-                xy = np.vstack([xy[0] - EDGE_EXTENSION_M * d / np.hypot(*d), xy])
-            polys.append(shapely.buffer(shapely.LineString(xy), half, cap_style="flat"))
-        self.drivable = shapely.union_all(polys)
-        shapely.prepare(self.drivable)
-        self.lane_polys = [shapely.buffer(shapely.LineString(ln.xy), half, cap_style="flat") for ln in lanes]
-        self.tree = shapely.STRtree(self.lane_polys)
-        self.points = np.concatenate([ln.xy for ln in lanes])  # (P, 2)
-        tang = [np.gradient(ln.xy, axis=0) for ln in lanes]
-        self.tangent = np.concatenate([t / np.maximum(np.hypot(t[:, :1], t[:, 1:]), 1e-9) for t in tang])
-        self.speed_class = np.concatenate([np.full(len(ln.xy), ln.speed_class) for ln in lanes])
-        self.half = half
-        self.net = net
-
-    def speed_limits(self, ro) -> np.ndarray:
-        """(P,) [m/s] speed limit at every lane point: the scenario's limit x the lane's speed class."""
-        return ro.spec.cast.speed_limit * self.speed_class
-
-    def red_light_runs(self, ro) -> int:
-        return _red_light(ro, ro.routes)
-
-    def centrelines(self):
-        """(xy, is_connector) of every drawn lane (animation)."""
-        return [(ln.xy, ln.kind == CONNECTOR) for ln in self.net.lanes if ln.kind != WALKWAY]
-
-    def light_marks(self, ro, f: int):
-        """(xy, light state) of every stop line at frame f (animation)."""
-        if not ro.lights:
-            return []
-        out = []
-        for ln in self.net.lanes:
-            if ln.kind != WALKWAY and ln.signal >= 0:
-                k = int(np.clip(np.searchsorted(ln.s, max(ln.stop_s, 0.0)), 0, len(ln.xy) - 1))
-                out.append((ln.xy[k], int(ro.lights[ln.signal][f])))
-        return out
-
-    @property
-    def crosswalks(self):
-        return self.net.crosswalks
-
-    @classmethod
-    def of(cls, net) -> MapGeometry:
-        key = id(net)
-        if key not in cls._cache:
-            cls._cache[key] = (net, cls(net))  # keep net alive so the id is not reused
-        return cls._cache[key][1]
-
-    def lanes_touched(self, corners: np.ndarray) -> int:
-        poly = shapely.Polygon(corners)
-        return int(sum(self.lane_polys[i].intersects(poly) for i in self.tree.query(poly)))
+    """The rollout's map (``map_geometry``: a ``sumo_loop.SumoMap`` of the lanes around its paths)."""
+    if getattr(ro, "map_geometry", None) is None:
+        raise ValueError(f"rollout {getattr(ro, 'scenario_id', '?')!r} carries no map geometry (map_geometry)")
+    return ro.map_geometry
 
 
 # ---------------------------------------------------------------- the metrics
@@ -285,24 +217,6 @@ def _comfort(ro: ClosedLoopRollout) -> tuple[bool, dict]:
     ok = q["lon_acc_min"] >= COMFORT["lon_acc_min"] and all(
         q[k] <= COMFORT[k] for k in COMFORT if k != "lon_acc_min")
     return bool(ok), q
-
-
-def _red_light(ro: ClosedLoopRollout, candidates) -> int:
-    """Number of stop-line crossings on red."""
-    if not ro.lights:
-        return 0
-    net = ro.net
-    prev = None
-    count = 0
-    for f in range(len(ro.t)):
-        r, s, _, _ = project_on_routes(net, candidates, ro.ego[f, 0], ro.ego[f, 1])
-        route = net.routes[r]
-        front = s + EGO_FRONT
-        if prev is not None and prev[0] == r and route.signal >= 0 and prev[1] < route.stop_s <= front \
-                and ro.lights[route.signal][f] == RED:
-            count += 1
-        prev = (r, front)
-    return count
 
 
 def scenario_metrics(ro: ClosedLoopRollout) -> dict:

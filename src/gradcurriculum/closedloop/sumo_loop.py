@@ -13,7 +13,7 @@ state), so the loop re-runs it:
   features are checked against the stored row (``ClosedLoopError`` if they differ: another SUMO version, an
   edited net). The log gives the expert (the ego's own future) and, *non-reactive*, every other agent.
 - *non-reactive*: no SUMO runs during the loop, so all windows of a chunk are planned as one batch per step
-  (``SumoWorld``, B scenarios of any simulations, like ``simulation.ClosedLoopWorld``). A ``log_cache``
+  (``SumoWorld``, B windows of any simulations, one ``simulation.ClosedLoopWorld``). A ``log_cache``
   folder keeps the re-simulated logs, so the grid re-runs each simulation once for all its runs.
 - *reactive*: SUMO drives everyone else and reacts to the ego. libsumo allows ONE simulation per process, so
   the windows of one simulation are run one after the other in one process (a ``task_map`` task per
@@ -44,7 +44,7 @@ from __future__ import annotations
 import hashlib
 import json
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +54,7 @@ import shapely
 from gradcurriculum.closedloop import controller
 from gradcurriculum.closedloop.controller import EgoState
 from gradcurriculum.closedloop.planners import ClosedLoopError, Planner
-from gradcurriculum.closedloop.simulation import AGENT_MODES, DT, PRESENT, ClosedLoopWorld
+from gradcurriculum.closedloop.simulation import AGENT_MODES, DT, PRESENT, ClosedLoopRollout, ClosedLoopWorld
 from gradcurriculum.io import write_bytes_atomic
 from gradcurriculum.parallel import task_map
 from gradcurriculum.scenario.contract import FIELDS, MAP_RADIUS_M, NUM_FUTURE, NUM_PAST, PEDESTRIAN, RED, UNKNOWN
@@ -65,7 +65,7 @@ from gradcurriculum.sim.sumo.networks import file_sha256
 SOURCE = "sumo"
 AGENT_MARGIN_M = 100.0  # [m] agents ever this close to the ego's logged path box are tracked
 MAP_MARGIN_M = 40.0  # [m] lanes this close to the ego's (executed or logged) path box enter the metrics map
-EDGE_EXTENSION_M = 60.0  # [m] lanes that leave the network continue straight (as metrics.EDGE_EXTENSION_M)
+EDGE_EXTENSION_M = 60.0  # [m] lanes that leave the network continue straight in the drivable area
 STATE_CHECK_MPS = 1e-3  # [m/s] live vs logged speed at a present: larger means the restart is not exact
 FEATURE_ATOL = 1e-3  # step-0 features vs the stored row
 RED_LIGHT_TOL_M = 0.3  # [m] past the stop line before a red counts as run (metrics.DRIVABLE_TOL_M's size)
@@ -285,37 +285,6 @@ def _bbox_hit(poly: np.ndarray, pts: np.ndarray) -> bool:
     return bool((poly.max(0) >= lo).all() and (poly.min(0) <= hi).all())
 
 
-# ------------------------------------------------------------------------------------------------ rollouts
-@dataclass
-class SumoRollout:
-    """One SUMO window's closed-loop run in global SUMO coordinates; fields as ``ClosedLoopRollout``'s."""
-
-    scenario_id: str
-    family: str
-    agents: str
-    planner: str
-    t: np.ndarray  # (F,) [s]
-    ego: np.ndarray  # (F, 6) rear-axle x, y, yaw, speed, acceleration, steering
-    expert: np.ndarray  # (F, 4) the logged ego's rear axle x, y, yaw, speed
-    agent_xy: np.ndarray  # (N, F, 2) box centres
-    agent_heading: np.ndarray  # (N, F)
-    agent_velocity: np.ndarray  # (N, F, 2)
-    agent_speed: np.ndarray  # (N, F)
-    agent_accel: np.ndarray  # (N, F)
-    agent_alive: np.ndarray  # (N, F) bool
-    agent_size: np.ndarray  # (N, 2)
-    agent_kind: np.ndarray  # (N,)
-    agent_parked: np.ndarray  # (N,) bool (SUMO has no parked cars: all False)
-    plans: np.ndarray  # (F - 1, 80, 3) global
-    open_loop_plan: np.ndarray  # (80, 3) ego frame
-    open_loop_expert: np.ndarray  # (80, 3) ego frame
-    agent_ids: np.ndarray  # (N,) SUMO ids
-    tls_states: list = field(default_factory=list)  # (F,) one state string per road.tls_ids, per frame
-    map_geometry: SumoMap | None = None
-    lights: dict = field(default_factory=dict)  # unused (synthetic signal groups); see tls_states
-    ego_size: tuple | None = None  # (length, width, rear axle -> centre) [m] of the SUMO car the ego is
-
-
 # ------------------------------------------------------------------------------------------------ the log
 LOG_CACHE_VERSION = 1  # bump when what a re-simulated log holds changes
 
@@ -384,7 +353,6 @@ class SumoWorld(ClosedLoopWorld):
         self.scenarios, self.mode, self.live = scenarios, agents, live
         self.b = len(scenarios)
         self.n_max = int(round(horizon_s / DT))
-        self.bt = None
         n_buf = PRESENT + 1 + self.n_max + 1
         self.eps = []
         for sc in scenarios:
@@ -568,7 +536,7 @@ class SumoWorld(ClosedLoopWorld):
             out[j, :, 2] = wrap_angle(ex["heading"][f + 1: f + 1 + NUM_FUTURE] - st.yaw[b])
         return out
 
-    def _rollout(self, b, ego_rec, ag, plans, ol_plan, ol_expert, planner) -> SumoRollout:
+    def _rollout(self, b, ego_rec, ag, plans, ol_plan, ol_expert, planner) -> ClosedLoopRollout:
         from gradcurriculum.sim.sumo.windows import REAR_AXLE_FRACTION
 
         ep = self.eps[b]
@@ -578,7 +546,7 @@ class SumoWorld(ClosedLoopWorld):
         stack = {k: np.stack(v[: n + 1], axis=1) for k, v in ag.items()}  # (N, F, ...)
         geo = SumoMap.around(ep["road"], [ego_rec[: n + 1, :2], expert[:, :2]])
         idx = ep["idx"]
-        return SumoRollout(
+        return ClosedLoopRollout(
             ep["sc"].scenario_id, ep["sc"].family, self.mode, getattr(planner, "name", type(planner).__name__),
             DT * np.arange(n + 1), ego_rec[: n + 1], expert, stack["xy"], stack["heading"], stack["vel"],
             stack["speed"], stack["accel"], stack["alive"], rec.size[idx], rec.kind[idx],
@@ -769,7 +737,7 @@ def _logs(scenarios: list[SumoScenario], record_s: dict, cache: str | Path | Non
 
 def run_nonreactive(scenarios: list[SumoScenario], planner: Planner, horizon_s: float = 15.0,
                     replan_every: int = 1, batch_size: int = 16, record_s: dict | None = None,
-                    log_cache: str | Path | None = None) -> list[SumoRollout]:
+                    log_cache: str | Path | None = None) -> list[ClosedLoopRollout]:
     """Non-reactive rollouts, in order: windows of any simulations, ``batch_size`` per planner call."""
     record_s = record_s or record_seconds(scenarios, horizon_s)
     logs = _logs(scenarios, record_s, log_cache)
@@ -780,7 +748,7 @@ def run_nonreactive(scenarios: list[SumoScenario], planner: Planner, horizon_s: 
 
 
 def run_reactive(scenarios: list[SumoScenario], planner: Planner, horizon_s: float = 15.0, replan_every: int = 1,
-                 log_cache: str | Path | None = None) -> list[SumoRollout]:
+                 log_cache: str | Path | None = None) -> list[ClosedLoopRollout]:
     """Reactive rollouts of windows of ONE simulation, in order (one log, one live SUMO, batch-1 planner calls)."""
     if len({sc.group for sc in scenarios}) != 1:
         raise ValueError("run_reactive takes the windows of one simulation")
@@ -806,7 +774,7 @@ def run_reactive(scenarios: list[SumoScenario], planner: Planner, horizon_s: flo
 
 def run_sumo_closed_loop(scenarios: list[SumoScenario], planner: Planner, agents: str = "nonreactive",
                          horizon_s: float = 15.0, replan_every: int = 1,
-                         log_cache: str | Path | None = None) -> list[SumoRollout]:
+                         log_cache: str | Path | None = None) -> list[ClosedLoopRollout]:
     """Closed-loop rollouts of SUMO windows in this process, in the given order (reactive: simulation by
     simulation; non-reactive: all windows batched, whatever simulations they come from)."""
     if agents == "nonreactive":

@@ -166,8 +166,8 @@ def choose_prediction_anchor(store, split: str = "train", limit: int = ANCHOR_CH
                              chunk: int = 1024) -> tuple[str, dict[str, float]]:
     """(name, {name: ADE [m]}): the extrapolation with the lowest ADE over the valid future steps of the
     predicted neighbours of the first ``limit`` scenarios of ``split`` (what ``prediction_anchor=auto``
-    becomes). Ties go to the simpler one (``NEIGHBOR_EXTRAPOLATIONS``' order). The families' vehicles
-    brake and accelerate smoothly, so constant acceleration wins there; SUMO's pull away from lights
+    becomes). Ties go to the simpler one (``NEIGHBOR_EXTRAPOLATIONS``' order). The removed family simulator's
+    vehicles braked and accelerated smoothly, so constant acceleration won there; SUMO's pull away from lights
     and its pedestrians' accelerations are noisy, so the held one wins there (the closing notes of the
     urban-traffic issue). Raises ``ValueError`` naming the store when the split has no valid neighbour future."""
     rows = store.rows(split)[:limit]

@@ -150,7 +150,7 @@ class PlanningHead(nn.Module):
         )
         # Start from near-zero controls, i.e. about the constant-velocity plan, instead of random
         # ones: random outputs mostly land beyond the clip limits, where the clamp passes no
-        # gradient, and the plan then learns slowly (tiny preset, 800 synthetic scenarios, 5 epochs:
+        # gradient, and the plan then learns slowly (tiny preset, 800 family-simulator scenarios, 5 epochs:
         # planADE 16.1 m with the default init, 4.9 m with this one). Not exactly zero, so every
         # earlier layer still gets a gradient at the first step.
         nn.init.normal_(self.controls[-1].weight, std=1e-3)

@@ -97,14 +97,14 @@ NPZ_KEYS = {f.npz_key: f.name for f in FIELDS if f.npz_key}
 # The manifest: one row per scenario, in store row order.
 MANIFEST_COLUMNS = {
     "scenario_id": "string",  # stable, unique; scores are keyed by it
-    "source": "string",  # synthetic | gameformer_npz | scenarionet | argoverse2 | nuplan
-    "map_name": "string",  # map / city / synthetic road network
-    "scenario_type": "string",  # nuPlan scenario tag or synthetic family
+    "source": "string",  # sumo | gameformer_npz | scenarionet | argoverse2 | nuplan
+    "map_name": "string",  # map / city / SUMO network
+    "scenario_type": "string",  # nuPlan scenario tag (SUMO: the first matching rule of scenario.tags)
     "split": "string",  # train | val | test
     "token": "string",  # the source's own id (16 hex for nuPlan-like data)
     # Scenarios that share recorded time (windows of one log or scene) share a group, so a split
     # by group never puts overlapping windows on both sides (leakage). nuPlan: the log name;
-    # ScenarioNet: the source scenario; AV2: the scenario id; synthetic: the road network;
+    # ScenarioNet: the source scenario; AV2: the scenario id; SUMO: the simulation;
     # GameFormer .npz: the file (the cache records no log).
     "group": "string",
 }

@@ -268,7 +268,7 @@ def corrupt_store(src: str | Path, out: str | Path, kind: str, fraction: float, 
     The block: kind, fraction, seed, sigma_m (noisy-future, else None), fields (changed), num_train,
     num_requested (round(fraction x num_train)), num_qualified (training scenarios the kind can
     corrupt), num_corrupted, shortfall (num_corrupted < num_requested), the thresholds, the source's
-    path and content hash, and corrupted_by_split. The source's other schema keys (e.g. ``synthetic``,
+    path and content hash, and corrupted_by_split. The source's other schema keys (e.g. ``sumo``,
     which closed-loop evaluation of the untouched val split needs) are kept; ``derived`` names the op.
     """
     store = ScenarioStore(src)

@@ -2,7 +2,7 @@
 
 Scenarios that share recorded time share a ``group`` (the manifest column; see
 ``contract.MANIFEST_COLUMNS``): nuPlan's log, ScenarioNet's source scenario, Argoverse 2's
-scenario id, the synthetic road network. Overlapping windows of one log see the same agents
+scenario id, the SUMO simulation. Overlapping windows of one log see the same agents
 and the same seconds of driving, so a window in train and its neighbour in val would let
 validation (and TracIn's val gradients) measure memorisation, not generalisation. A split
 by group therefore puts every window of one group on the same side.

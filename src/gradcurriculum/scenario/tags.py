@@ -80,7 +80,7 @@ Rules, in priority order (the constants below hold every number, with units):
 8a. ``cut_in``: a vehicle at least 2.5 m to the side (in the ego's pose) at the first future
    step is in the ego's lane 3-30 m ahead at some step within 5 s, while the ego keeps its own
    lane (|lateral shift| < 1.5 m): the other car changed lanes, not the ego. (Not a nuPlan type;
-   the family simulator's cut-in family is what it checks.)
+   it finds SUMO's scripted cut-ins, ``sim.sumo.events``.)
 8b. ``lead_braking_hard``: a vehicle in the ego's lane 3-40 m ahead slows at more than 3 m/s^2
    (span speeds of its stored positions, 0.5 s apart) within the first 5 s.
 9. ``high_lateral_acceleration``: max |a_lat| over the window > 2 m/s^2.
@@ -88,7 +88,7 @@ Rules, in priority order (the constants below hold every number, with units):
     centre: a 2 s gap at 10 m/s) for most of the first 3 s; moving or not.
 11. ``following_lane_with_lead``: moving now, and a lead 3 m to max(40 m, 3 s x v0) ahead for
     most of the first 3 s (a 3 s time gap: above 13.3 m/s a lead beyond 40 m still leads;
-    the synthetic lead-following family keeps its lead 38-50 m ahead at 14-17 m/s).
+    leads on fast urban streets are often 40-50 m ahead).
 12. ``stationary_in_traffic``: stopped now, >= 3 vehicles within 10 m now.
 13. ``near_multiple_vehicles``: >= 6 vehicles within 20 m now.
 14. ``stationary``: every span speed of the window <= 0.5 m/s (the ego never moves).

@@ -1,23 +1,15 @@
-"""The embedded traffic simulator: road networks, agent models, the expert ego, scenario families.
+"""The embedded traffic source: city traffic from Eclipse SUMO (``gradcurriculum.sim.sumo``).
 
-    from gradcurriculum.sim.families import FAMILIES
-    from gradcurriculum.sim.world import simulate
-    rollout = simulate(FAMILIES["cut_in"].build(np.random.default_rng(0)))
-    rollout.scene  # a global-frame scenario.features.WorldScene
+- ``sumo.networks``: the shipped street networks and the user's ``.net.xml`` (lanes, connectors, lights,
+  crosswalks);
+- ``sumo.demand``: vehicles of several classes and pedestrians, drawn per simulation;
+- ``sumo.events``: scripted cut-ins and hard brakes, the long tail SUMO's own models rarely give;
+- ``sumo.simulate``: one libsumo run, recorded at 10 Hz;
+- ``sumo.windows``: scenario windows cut from a recording, any car as ego;
+- ``sumo.source``: the dataset source (``data synth``), deterministic over workers.
 
-- ``geometry``: straights, arcs, Hermite connectors;
-- ``roads``: lane graph, routes, signal plans, conflict zones, compiled lookup tables;
-- ``maps``: the synthetic networks (straight/curved roads, four-way, T, merge, pickup bay);
-- ``agents``: IDM/ACC car following, gap acceptance, zipper merges, MOBIL, pedestrians,
-  cyclists, parked cars, sizes and kinematic limits;
-- ``expert``: the ego's expert parameters and its nuPlan-style state (rear axle);
-- ``world``: the batched 5 Hz simulation recorded at 10 Hz, and the WorldScene it yields;
-- ``families``: nuPlan-like scenario types and the default long-tailed mix.
-
-The dataset source built on it is ``gradcurriculum.sim.source`` (engine ``synthetic``). The default engine
-is ``sumo`` (``gradcurriculum.sim.sumo``): city traffic from Eclipse SUMO, whose statistics match recorded
-urban driving (README, "realism"); the family simulator stays selectable.
+Its statistics match recorded urban driving (README, "realism").
 """
 
-ENGINES = ("sumo", "synthetic")  # what ``data synth --engine`` and ``demo --engine`` take
+ENGINES = ("sumo",)  # what ``data synth --engine`` takes
 DEFAULT_ENGINE = "sumo"

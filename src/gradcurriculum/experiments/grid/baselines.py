@@ -103,7 +103,7 @@ def grid_baselines(cfg: GridConfig, workers: int | None = None) -> pd.DataFrame:
     Writes ``<out>/baselines/metrics.json`` (validation metrics, the ridge's lambda, the store's
     content hash, closed-loop scores and their settings), ``<out>/baselines/ridge.npz`` and the
     tidy ``<out>/baselines.parquet``. A record of the same store is reused; the closed loop
-    (synthetic stores, ``closed_loop=True``) is rerun only when its settings changed, on ``workers`` processes
+    (SUMO stores, ``closed_loop=True``) is rerun only when its settings changed, on ``workers`` processes
     (``baseline_closed_loop``).
     """
     from gradcurriculum.scenario.store import ScenarioStore

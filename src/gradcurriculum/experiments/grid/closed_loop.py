@@ -1,5 +1,5 @@
 """The grid's closed-loop hook: a finished run's best checkpoint driven in the simulator, once per run
-(``closed_loop.json``), on stores the closed loop can re-simulate (synthetic or SUMO)."""
+(``closed_loop.json``), on stores the closed loop can re-simulate (SUMO stores)."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def closed_loop_scores(aggregate: dict, suffix: str) -> dict[str, float]:
 
 
 def _can_resimulate(store) -> bool:
-    """Whether the closed loop can restart the store's scenarios (synthetic or SUMO; ``closedloop.scenarios``)."""
+    """Whether the closed loop can restart the store's scenarios (a SUMO store; ``closedloop.scenarios``)."""
     from gradcurriculum.closedloop.scenarios import can_resimulate
 
     return can_resimulate(store)

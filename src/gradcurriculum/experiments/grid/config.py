@@ -63,14 +63,13 @@ class GridConfig:
     # TracIn and loss scores in this many shards on the grid's backend (a GPU each on a Ray cluster with
     # GPUs; valuation/sharded.py); 0: one pass in this process. The scores do not depend on it.
     score_shards: int = 0
-    # Closed loop (stores it can re-simulate: synthetic or SUMO): each finished run is also driven in the simulator
+    # Closed loop (SUMO stores, which it can re-simulate): each finished run is also driven in SUMO
     closed_loop: bool = False
     closed_loop_limit: int = 16  # validation scenarios (0 = all)
     closed_loop_horizon_s: float = 8.0
     closed_loop_replan_every: int = 2  # planner calls every N steps of 0.1 s
-    # Agent modes driven (CLS-NR, CLS-R). On SUMO stores a reactive window re-runs its simulation and costs
-    # about 3x a non-reactive one (16 windows: 43 s against 14.5 s per run), so `demo --engine sumo` drives
-    # the non-reactive mode only.
+    # Agent modes driven (CLS-NR, CLS-R). A reactive window re-runs its SUMO simulation and costs about 3x a
+    # non-reactive one (16 windows: 43 s against 14.5 s per run), so the demo drives the non-reactive mode only.
     closed_loop_agents: list[str] = field(default_factory=lambda: ["nonreactive", "reactive"])
     # Training: overrides applied on top of the preset's (key=value, as for `gradcurriculum train`)
     train: list[str] = field(default_factory=list)
@@ -86,10 +85,10 @@ class GridConfig:
 # follows its lane; the demo grid, 3 seeds: planADE 2.60 m against 3.52 with the acceleration anchor
 # alone, closed loop CLS-NR 64.9 against 36.8), and the predictions as residuals over the extrapolation
 # that fits the store's training neighbours best (prediction_anchor=auto: constant acceleration on the
-# families, held acceleration on SUMO; an untrained planner then predicts it); curvature outputs in
-# units of 0.01 1/m (raw curvature outputs were the largest single cause of slow learning); no dropout
-# (short runs underfit; dropout's mask draws were also 20 % of a CPU step); cosine LR with warm-up;
-# the planning terms weighted 3x against the 2 x 11 prediction terms; clipping at 1.
+# removed family simulator's smooth traffic, held acceleration on SUMO; an untrained planner then
+# predicts it); curvature outputs in units of 0.01 1/m (raw curvature outputs were the largest single
+# cause of slow learning); no dropout (short runs underfit; dropout's mask draws were also 20 % of a CPU
+# step); cosine LR with warm-up; the planning terms weighted 3x against the 2 x 11 prediction terms; clipping at 1.
 LEARNING_RECIPE = [
     "planner_overrides.input_normalization=true", "planner_overrides.prediction_anchor=auto",
     "planner_overrides.plan_anchor=route",
@@ -109,7 +108,8 @@ GRID_PRESETS: dict[str, dict] = {
     # difference is significant at 14 seeds; the closing note of the planner-learning issue).
     "demo": {"train": ["preset=tiny", *LEARNING_RECIPE, "epochs=6", "batch_size=16", "accumulate=1", "lr=1.5e-3",
                        "warmup_steps=25"],
-             "e_warm": 1, "e_ramp": 4, "closed_loop": True},
+             # Non-reactive only: both modes put the demo at 18 min 55 s (closed_loop_agents above).
+             "e_warm": 1, "e_ramp": 4, "closed_loop": True, "closed_loop_agents": ["nonreactive"]},
     # A serious CPU experiment (about an hour per run on 5,148 scenarios): the cpu planner and the recipe.
     "cpu": {"train": ["preset=cpu", *LEARNING_RECIPE, "epochs=6", "batch_size=16", "accumulate=1", "lr=1e-3",
                       "warmup_steps=100"],
@@ -129,7 +129,7 @@ GRID_PRESETS: dict[str, dict] = {
 # an open-loop comparison, oracle vs uniform on planADE.
 KNOWN_ANSWER = "known-answer"
 GRID_PRESETS[KNOWN_ANSWER] = {
-    **{k: v for k, v in GRID_PRESETS["demo"].items() if k != "closed_loop"},
+    **{k: v for k, v in GRID_PRESETS["demo"].items() if k not in ("closed_loop", "closed_loop_agents")},
     "methods": ["uniform", "tracin_proponents", "tracin_opponents", "loss_spl", "metadata", "tracin_top20",
                 "tracin_bottom20", "hybrid_opponents", "oracle"],
     "seeds": [3407, 42, 2024, 7, 123, 777],

@@ -1,7 +1,7 @@
 """Scripted long-tail events on top of SUMO's own drivers: hard braking and cut-ins (``ScriptedEvents``).
 
 SUMO's drivers brake hard and cut in only when something forces them, so the long-tail types the
-family simulator scripts were rare in SUMO windows (``scenario.tags``): a lead braking at more than
+family simulator (since removed) scripted were rare in SUMO windows (``scenario.tags``): a lead braking at more than
 3 m/s^2 in 0.08 % of them against 3.0 %, a cut-in in 1.7 % against 4.9 %. Both are scripted here
 through libsumo, so one engine gives them:
 

@@ -254,7 +254,10 @@ def generate_splits(requests: list[tuple[str, int]], seed: int, net: str | Path 
                         # past the split's end is wasted (a shortfall from an optimistic estimate adds a round).
                         limit = min(sp.cap, int(np.ceil(LIMIT_SLACK * (sp.num - sp.made - expected))))
                         tasks.append((sp, plan, limit))
-                        expected += float(np.mean(sp.yields)) if sp.yields else expected_yield(plan, sp.cap)
+                        per_sim = float(np.mean(sp.yields)) if sp.yields else expected_yield(plan, sp.cap)
+                        # At least one window each: simulations that all gave none so far would otherwise plan
+                        # every simulation up to max_sims in this round.
+                        expected += max(per_sim, 1.0)
                         sp.index += 1
                 with task_map(backend, min(workers, len(tasks)), address) as imap:
                     results = imap(simulate_windows, [(plan, mix, limit) for _sp, plan, limit in tasks])
@@ -297,6 +300,26 @@ def expected_yield(plan: SimPlan, cap: int) -> float:
     lane_km = road_extent(load_network(plan.net_path))[0]
     vehicles = plan.demand["vehicles_per_lane_km"] * lane_km
     return float(min(cap, KEEP_FRACTION * CANDIDATES_PER_VEHICLE * vehicles))
+
+
+def parse_mix(text: str) -> dict[str, float]:
+    """'cut_in=0.2,following_lane_with_lead=0.8' -> {type: share} as written (``normalise_mix`` checks it)."""
+    mix: dict[str, float] = {}
+    for item in text.split(","):
+        if not item.strip():
+            continue
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--mix item {item!r} is not type=share")
+        try:
+            share = float(value)
+        except ValueError:
+            raise ValueError(f"--mix share {value!r} of {name.strip()!r} is not a number") from None
+        name = name.strip()
+        if name in mix:
+            raise ValueError(f"--mix: scenario type {name!r} appears twice")
+        mix[name] = share
+    return mix
 
 
 def normalise_mix(mix: dict[str, float]) -> dict[str, float]:
