@@ -4,12 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from scenes import make_items
-
-# A small street network shipped for the tests: SUMO stores on it are made in seconds.
-SUMO_NET = Path(__file__).resolve().parent / "data" / "sumo" / "user_city.net.xml"
-SUMO_RECORD_S = 20.0  # [s] recorded per simulation (default 60): presents in [2, 12] s, fast
-SUMO_MIN_SIMS = 4  # simulations per split at least (default 10): fewer simulations for a few dozen windows
+from scenes import SUMO_MIN_SIMS, SUMO_NET, SUMO_RECORD_S, make_items, make_sumo_store
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -30,21 +25,6 @@ def small_store(tmp_path):
 
     items = make_items(12, seed=1) + make_items(4, seed=2, split="val")
     return write_store(tmp_path / "store", items), items
-
-
-def make_sumo_store(out, train: int, val: int, seed: int = 0, net=SUMO_NET, workers: int = 1) -> Path:
-    """A SUMO store at ``out`` made in-process with short recordings (``SUMO_RECORD_S``) and at least
-    ``SUMO_MIN_SIMS`` simulations per split, on the tests' network unless ``net`` is given (None: the
-    shipped networks). The closed loop re-simulates it like any SUMO store: the schema records every input."""
-    from gradcurriculum.sim.sumo import source as sumo
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(sumo, "RECORD_S", SUMO_RECORD_S)
-    mp.setattr(sumo, "MIN_SIMS_PER_SPLIT", SUMO_MIN_SIMS)
-    try:
-        return sumo.synthesize_store(out, train=train, val=val, seed=seed, net=net, workers=workers, progress=False)
-    finally:
-        mp.undo()
 
 
 @pytest.fixture

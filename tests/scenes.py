@@ -1,16 +1,23 @@
-"""Small hand-made scenes with known geometry, for tests that need no simulator."""
+"""Small hand-made scenes with known geometry, for tests that need no simulator; small SUMO stores for those
+that do."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from gradcurriculum.scenario.contract import GREEN, NUM_FUTURE, NUM_PAST, PEDESTRIAN, RED, VEHICLE
 from gradcurriculum.scenario.features import WorldScene, extract_features
 
 REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
 T = NUM_PAST + NUM_FUTURE
+
+# A small street network shipped for the tests: SUMO stores on it are made in seconds.
+SUMO_NET = Path(__file__).resolve().parent / "data" / "sumo" / "user_city.net.xml"
+SUMO_RECORD_S = 20.0  # [s] recorded per simulation (default 60): presents in [2, 12] s, fast
+SUMO_MIN_SIMS = 4  # simulations per split at least (default 10): fewer simulations for a few dozen windows
 
 
 def straight_scene(
@@ -92,3 +99,18 @@ def record_trained_rows(monkeypatch) -> list[int]:
 
     monkeypatch.setattr(PlannerModule, "training_step", spy)
     return seen
+
+
+def make_sumo_store(out, train: int, val: int, seed: int = 0, net=SUMO_NET, workers: int = 1) -> Path:
+    """A SUMO store at ``out`` made in-process with short recordings (``SUMO_RECORD_S``) and at least
+    ``SUMO_MIN_SIMS`` simulations per split, on the tests' network unless ``net`` is given (None: the
+    shipped networks). The closed loop re-simulates it like any SUMO store: the schema records every input."""
+    from gradcurriculum.sim.sumo import source as sumo
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(sumo, "RECORD_S", SUMO_RECORD_S)
+    mp.setattr(sumo, "MIN_SIMS_PER_SPLIT", SUMO_MIN_SIMS)
+    try:
+        return sumo.synthesize_store(out, train=train, val=val, seed=seed, net=net, workers=workers, progress=False)
+    finally:
+        mp.undo()

@@ -20,9 +20,9 @@ import pytest
 from typer.testing import CliRunner
 
 from gradcurriculum.cli import app
+from scenes import SUMO_NET
 
 runner = CliRunner()
-SUMO_NET = Path(__file__).resolve().parent / "data" / "sumo" / "user_city.net.xml"  # a small test network
 
 
 @pytest.fixture

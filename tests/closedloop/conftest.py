@@ -7,27 +7,18 @@ red light) from its logs and features, and fail if the fixture has none.
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
-NET = Path(__file__).resolve().parents[1] / "data" / "sumo" / "user_city.net.xml"
+from scenes import make_sumo_store
+
 HORIZON_S = 6.0  # [s] closed-loop horizon of the shared rollouts
 
 
 @pytest.fixture(scope="session")
 def sumo_store(tmp_path_factory):
+    """This folder's own store (it shadows tests/conftest.py's 40 + 10): 8 + 8 windows, 2 per simulation."""
     pytest.importorskip("libsumo")
-    from gradcurriculum.sim.sumo import source as sumo
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(sumo, "RECORD_S", 20.0)  # presents in [2, 12] s of the recording: fast
-    mp.setattr(sumo, "MIN_SIMS_PER_SPLIT", 4)  # 2 windows per simulation: the windows these tests were written on
-    try:
-        return sumo.synthesize_store(tmp_path_factory.mktemp("sumo") / "store", train=8, val=8, seed=0, net=NET,
-                                     workers=1, progress=False)
-    finally:
-        mp.undo()
+    return make_sumo_store(tmp_path_factory.mktemp("sumo") / "store", train=8, val=8, seed=0)
 
 
 @pytest.fixture(scope="session")

@@ -12,10 +12,11 @@ import hashlib
 import json
 import os
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
+
+from scenes import SUMO_NET
 
 sumolib = pytest.importorskip("sumolib", reason="sumolib not installed (pip install sumolib==1.28.0)")
 shapely = pytest.importorskip("shapely")
@@ -25,7 +26,7 @@ from shapely.geometry import LineString, Point, Polygon  # noqa: E402
 from gradcurriculum.scenario.contract import GREEN, RED, UNKNOWN, YELLOW  # noqa: E402
 from gradcurriculum.sim.sumo import networks as nw  # noqa: E402
 
-FIXTURE = Path(__file__).resolve().parents[1] / "data" / "sumo" / "user_city.net.xml"
+FIXTURE = SUMO_NET  # the tests' user-supplied network
 SPECIAL = ("crossing", "walkingarea")
 
 

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import json
 import xml.etree.ElementTree as ET
-from pathlib import Path
 
 import numpy as np
 import pytest
+
+from scenes import SUMO_NET
 
 libsumo = pytest.importorskip("libsumo", reason="libsumo not installed (pip install libsumo==1.28.0)")
 
@@ -26,7 +27,7 @@ from gradcurriculum.sim.sumo.networks import load_network  # noqa: E402
 from gradcurriculum.sim.sumo.simulate import _bodies_on_tracks, simulate  # noqa: E402
 from gradcurriculum.sim.sumo.windows import window_candidates, window_scene  # noqa: E402
 
-FIXTURE = Path(__file__).resolve().parents[1] / "data" / "sumo" / "user_city.net.xml"
+FIXTURE = SUMO_NET  # the tests' user-supplied network
 PRESENT = NUM_PAST - 1
 DEMAND = DemandSpec(vehicles_per_lane_km=12.0, pedestrians_per_km=40.0, duration_s=40.0, seed=5)
 

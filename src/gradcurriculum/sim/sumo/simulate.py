@@ -43,8 +43,10 @@ from gradcurriculum.sim.sumo.events import ScriptedEvents
 STEP_S = DT_S  # [s] SUMO step = recording step
 TRACK_LEAD_STEPS = 50  # FCD starts 5 s before the recording: the tracks bodies follow (_bodies_on_tracks)
 LANE_CHANGE_S = 3.0  # [s] a lane change takes this long (SUMO's default is instantaneous)
+# Collisions are not checked (``none``): the metrics check the ego's, and "warn" changed no trajectory (same
+# store bytes) but cost time: grid6x6 simulated in 4.9 s against 6.2 s (means of 3 runs, 2026-12-23).
 SUMO_OPTIONS = ("--ignore-route-errors", "--time-to-teleport", "-1", "--no-step-log", "--no-warnings",
-                "--lanechange.duration", str(LANE_CHANGE_S), "--collision.action", "warn")
+                "--lanechange.duration", str(LANE_CHANGE_S), "--collision.action", "none")
 
 
 def vtype_sizes() -> dict[str, tuple[int, float, float]]:
