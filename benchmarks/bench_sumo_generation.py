@@ -8,7 +8,10 @@ every simulation, the windows' features and tags, and writing the store all coun
 >= 300 windows/s with 2 workers on ``--train 5148 --val 1286``. The machine is shared and single runs
 vary by +-20 %, so each configuration runs ``--repeat`` times and the median is the figure quoted
 (the best is shown beside). Every run's store content hash is printed: equal hashes across runs and
-worker counts are the determinism check. Writes benchmarks/results/sumo_generation.json (atomically).
+worker counts are the determinism check. ``--sumo-only`` then times SUMO alone (``simulate``: libsumo's
+steps, the scripted events, the FCD output read back) for the simulations the store lists, on as many
+forked processes as the largest worker count: the part of the budget no featurisation change can save.
+Writes benchmarks/results/sumo_generation.json (atomically).
 """
 
 from __future__ import annotations
@@ -46,6 +49,31 @@ def run(train: int, val: int, workers: int, seed: int, out: Path) -> dict:
             "simulations": len(schema["sumo"]["simulations"]), "sumo_version": schema["sumo"]["sumo_version"]}
 
 
+def _simulate(sim: dict) -> float:
+    """[s] one stored simulation re-run by ``simulate`` alone (its recording is dropped)."""
+    from gradcurriculum.sim.sumo import source as sumo
+    from gradcurriculum.sim.sumo.demand import DemandSpec
+    from gradcurriculum.sim.sumo.networks import load_network
+    from gradcurriculum.sim.sumo.simulate import simulate
+
+    t0 = time.perf_counter()
+    simulate(sim["net_path"], load_network(sim["net_path"]), DemandSpec(**sim["demand"]), sumo.WARMUP_S,
+             sumo.RECORD_S, tls_every=10, sumo_seed=int(sim["sumo_seed"]))
+    return time.perf_counter() - t0
+
+
+def sumo_only(store: Path, workers: int) -> dict:
+    """Wall and summed seconds of SUMO alone for every simulation of ``store`` on ``workers`` processes."""
+    import multiprocessing as mp
+
+    sims = json.loads((store / "schema.json").read_text())["sumo"]["simulations"]
+    t0 = time.perf_counter()
+    with mp.get_context("fork").Pool(workers) as pool:
+        each = pool.map(_simulate, sims, chunksize=1)
+    return {"workers": workers, "simulations": len(sims), "wall_s": time.perf_counter() - t0,
+            "summed_s": sum(each), "min_s": min(each), "max_s": max(each)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--train", type=int, default=5148)
@@ -54,6 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="runs per worker count (median and best reported)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "sumo_generation.json")
+    ap.add_argument("--sumo-only", action="store_true", help="also time SUMO alone for the store's simulations")
     args = ap.parse_args(argv)
 
     load = os.getloadavg()
@@ -65,6 +94,7 @@ def main(argv=None) -> int:
             rates = [r["windows_per_s"] for r in runs]
             rows.append({"workers": w, "runs": runs, "median_per_s": statistics.median(rates),
                          "best_per_s": max(rates)})
+        alone = sumo_only(tmp / f"w{args.workers[-1]}_0", max(args.workers)) if args.sumo_only else None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
@@ -78,6 +108,11 @@ def main(argv=None) -> int:
     hashes = {r["content_hash"] for row in rows for r in row["runs"]}
     print(f"content hashes: {len(hashes)} distinct over {sum(len(r['runs']) for r in rows)} runs "
           f"({'deterministic' if len(hashes) == 1 else 'NOT deterministic'}): {sorted(hashes)[0][:16]}...")
+    if alone is not None:
+        budget = (args.train + args.val) / GOAL_WINDOWS_PER_S
+        print(f"SUMO alone: {alone['wall_s']:.1f} s wall on {alone['workers']} processes for {alone['simulations']} "
+              f"simulations ({alone['summed_s']:.1f} s summed, {alone['min_s']:.1f}-{alone['max_s']:.1f} s each); "
+              f"the goal allows {budget:.1f} s for the whole command")
     two = next((r for r in rows if r["workers"] == 2), None)
     if two is not None:
         verdict = "meets" if two["median_per_s"] >= GOAL_WINDOWS_PER_S else "misses"
@@ -85,7 +120,7 @@ def main(argv=None) -> int:
     write_json_atomic(args.out, {
         "benchmark": "sumo_generation", "goal_windows_per_s": GOAL_WINDOWS_PER_S, "train": args.train,
         "val": args.val, "seed": args.seed, "cpu_count": os.cpu_count(), "load_average_before": list(load),
-        "python": sys.version.split()[0], "platform": platform.platform(), "results": rows,
+        "python": sys.version.split()[0], "platform": platform.platform(), "results": rows, "sumo_only": alone,
         "deterministic": len(hashes) == 1})
     print(f"wrote {args.out}")
     return 0
