@@ -225,7 +225,7 @@ def _approach(road, lane: int, stop_past_line_m: float, length: float = 4.5, rea
         scenario_id="approach", family="stopping_at_traffic_light", agents="nonreactive", planner="hand-made",
         t=0.1 * np.arange(F), ego=ego, expert=ego[:, :4].copy(), agent_xy=np.zeros((0, F, 2)), agent_heading=none,
         agent_velocity=np.zeros((0, F, 2)), agent_speed=none, agent_accel=none, agent_alive=none.astype(bool),
-        agent_size=np.zeros((0, 2)), agent_kind=np.zeros(0, np.int64), agent_parked=np.zeros(0, bool),
+        agent_size=np.zeros((0, 2)), agent_kind=np.zeros(0, np.int64),
         agent_ids=np.zeros(0, str), plans=np.zeros((F - 1, 80, 3)), open_loop_plan=np.zeros((80, 3)),
         open_loop_expert=np.zeros((80, 3)), tls_states=states, ego_size=(length, 1.8, rear_to_centre),
         map_geometry=sumo_loop.SumoMap(road, np.arange(road.num_lanes)))

@@ -24,7 +24,8 @@ def evaluate_closed_loop_cmd(
                               "baselines/ridge.npz)."),
     data: Path = typer.Option(..., "--data", help="A SUMO store (from data synth; its windows are re-simulated)."),
     split: str = typer.Option("val", "--split", callback=check_split, help="Split to evaluate (train, val, test)."),
-    agents: str = typer.Option("nonreactive", help="nonreactive (log replay) or reactive (IDM / yielding agents)."),
+    agents: str = typer.Option("nonreactive",
+                               help="nonreactive (log replay) or reactive (SUMO's own drivers react to the ego)."),
     horizon: float = typer.Option(15.0, "--horizon", callback=_positive, help="Simulated seconds per scenario (> 0)."),
     limit: int = typer.Option(None, "--limit", min=1, help="Only the first N scenarios of the split."),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes (local), or Ray tasks at once (ray)."),
@@ -40,7 +41,7 @@ def evaluate_closed_loop_cmd(
     progress: bool = typer.Option(None, "--progress/--no-progress",
                                   help="Progress bar on stderr (default: on, off with --json)."),
 ) -> None:
-    """Drive a planner in the embedded simulator or SUMO (nuPlan-style closed loop) and score it."""
+    """Drive a planner in SUMO (nuPlan-style closed loop) on a SUMO store's windows and score it."""
     from gradcurriculum.closedloop import ClosedLoopError, evaluate_closed_loop
     from gradcurriculum.closedloop.planners import UNFITTED_REFERENCES
     from gradcurriculum.io import write_table_atomic

@@ -23,7 +23,7 @@ from gradcurriculum import palette
 from gradcurriculum.closedloop.metrics import box_corners, boxes_overlap, ego_box, ego_size, rollout_map
 from gradcurriculum.closedloop.simulation import ClosedLoopRollout
 from gradcurriculum.io import atomic_path, publish_dir, temp_dir_beside
-from gradcurriculum.scenario.contract import GREEN, PEDESTRIAN, RED, YELLOW
+from gradcurriculum.scenario.contract import GREEN, RED, YELLOW
 
 KIND_COLOURS = dict(enumerate(palette.AGENT_KINDS))
 LIGHT_COLOURS = {s: palette.LIGHTS[s] for s in (GREEN, YELLOW, RED)}
@@ -87,8 +87,6 @@ def animate_rollout(rollout: ClosedLoopRollout, out_path: str | Path, every: int
                                                zorder=9 if hit else 6)))  # a colliding agent is drawn over the ego
             if hit:
                 moving.append(ax.annotate("collision", xy + 2.5, color=palette.COLLISION, fontsize=8, zorder=10))
-            elif ro.agent_kind[j] != PEDESTRIAN and ro.agent_parked[j]:
-                moving.extend(ax.plot(*xy, "kx", ms=3, zorder=7))
         ego_poly = box_corners(ce[f], he[f], length, width)
         moving.append(ax.add_patch(Polygon(ego_poly, closed=True, fc=palette.EGO, ec="k", lw=0.8, zorder=8)))
         ax.set_xlim(cx - view_m, cx + view_m)

@@ -56,7 +56,6 @@ class ClosedLoopRollout:
     agent_alive: np.ndarray  # (N, F) bool
     agent_size: np.ndarray  # (N, 2) length, width
     agent_kind: np.ndarray  # (N,) contract agent type
-    agent_parked: np.ndarray  # (N,) bool (SUMO has no parked cars: all False)
     plans: np.ndarray  # (F - 1, 80, 3) the plan being tracked at each step (global frame)
     open_loop_plan: np.ndarray  # (80, 3) the plan at t = 0, ego frame
     open_loop_expert: np.ndarray  # (80, 3) the logged expert future at t = 0, ego frame

@@ -62,7 +62,6 @@ from gradcurriculum.scenario.features import WorldScene, extract_features, wrap_
 from gradcurriculum.sim.sumo.events import ScriptedEvents
 from gradcurriculum.sim.sumo.networks import file_sha256
 
-SOURCE = "sumo"
 AGENT_MARGIN_M = 100.0  # [m] agents ever this close to the ego's logged path box are tracked
 MAP_MARGIN_M = 40.0  # [m] lanes this close to the ego's (executed or logged) path box enter the metrics map
 EDGE_EXTENSION_M = 60.0  # [m] lanes that leave the network continue straight in the drivable area
@@ -549,8 +548,8 @@ class SumoWorld(ClosedLoopWorld):
         return ClosedLoopRollout(
             ep["sc"].scenario_id, ep["sc"].family, self.mode, getattr(planner, "name", type(planner).__name__),
             DT * np.arange(n + 1), ego_rec[: n + 1], expert, stack["xy"], stack["heading"], stack["vel"],
-            stack["speed"], stack["accel"], stack["alive"], rec.size[idx], rec.kind[idx],
-            np.zeros(len(idx), dtype=bool), plans[:n], ol_plan, ol_expert, rec.ids[idx], list(ep["tls"][: n + 1]),
+            stack["speed"], stack["accel"], stack["alive"], rec.size[idx], rec.kind[idx], plans[:n], ol_plan,
+            ol_expert, rec.ids[idx], list(ep["tls"][: n + 1]),
             geo, ego_size=(float(rec.size[ep["e"], 0]), float(rec.size[ep["e"], 1]),
                            REAR_AXLE_FRACTION * float(rec.size[ep["e"], 0])))
 

@@ -199,7 +199,7 @@ def _write_report(grid_dir: Path, out: Path, metrics: list[str] | None = None) -
     if closed:
         t = metrics_table(results[results["metric"].isin(closed)], closed, name="closed_loop", baselines=baselines,
                           baseline_docs=docs)
-        t.caption = (f"Closed loop in the embedded simulator (NR: non-reactive agents, R: reactive; "
+        t.caption = (f"Closed loop in SUMO (NR: non-reactive agents, R: reactive; "
                      f"{cfg.get('closed_loop_limit', 0) or 'all'} validation scenarios, "
                      f"{cfg.get('closed_loop_horizon_s', 0)} s, nuPlan-style score 0-100 with a red-light "
                      f"multiplier). " + t.caption)
